@@ -1,0 +1,97 @@
+"""Run configuration: one dataclass, one docstring per field, parsed by tyro for `rune train`."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Literal
+
+from rune.sac import SACConfig
+
+Method = Literal["rune", "pebble", "statent", "disagreement", "icm"]
+"""`rune`: ensemble-std bonus; `pebble`: no bonus; the rest: the paper's exploration baselines."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """A PEBBLE/RUNE run. Defaults follow the paper's tables (door-close, 1000 labels)."""
+
+    task: str = "door-close-v3"
+    """MetaWorld v3 task name."""
+    method: Method = "rune"
+    """Exploration bonus added to the learned reward."""
+    teacher: str = "oracle"
+    """Who labels: a scripted teacher (oracle, noisy, myopic, mistake, skip, equal: B-Pref's
+    models) or `human` (people in the browser, `rune serve` only)."""
+    teacher_beta: float | None = None
+    """Override the teacher's rationality (Bradley-Terry temperature; unset keeps the preset)."""
+    teacher_gamma: float | None = None
+    """Override the teacher's myopic discount over a segment's steps (1 weighs all equally)."""
+    teacher_eps: float | None = None
+    """Override the teacher's mistake probability (the label flipped)."""
+    teacher_skip: float | None = None
+    """Override the skip threshold, a fraction of the recent-return margin."""
+    teacher_equal: float | None = None
+    """Override the equal threshold, a fraction of the recent-return margin."""
+    feedback: int = 1000
+    """Total label budget."""
+    steps: int = 500_000
+    """Environment steps in all, seed and pre-training steps included."""
+    seed: int = 0
+    """Seed of everything random in the run."""
+    run_dir: Path | None = None
+    """Where the store, checkpoints and metrics go; default runs/TASK-METHOD-sSEED."""
+    resume: bool = False
+    """Continue the run in run_dir from its last checkpoint."""
+    seed_steps: int = 1000
+    """Uniformly random steps before any learning."""
+    unsup_steps: int = 9000
+    """Steps of unsupervised pre-training on the k-NN state-entropy reward."""
+    session_interval: int = 10_000
+    """Environment steps between feedback sessions."""
+    session_size: int = 50
+    """Queries asked per feedback session."""
+    segment_length: int = 50
+    """Steps per segment shown in a query."""
+    ensemble_size: int = 3
+    """Members of the reward-model ensemble."""
+    selector: str = "disagreement"
+    """Query selection: uniform, disagreement or entropy (the first session is always uniform)."""
+    candidate_factor: int = 10
+    """Candidate pairs scored per query asked."""
+    candidate_episodes: int = 100
+    """Candidates come from this many most recent episodes."""
+    reward_epochs: int = 10
+    """Most epochs of reward-model training per session."""
+    reward_accuracy_stop: float = 0.97
+    """Stop reward training early once every member's training accuracy reaches this."""
+    reward_batch_size: int = 128
+    """Minibatch size of reward-model training."""
+    beta0: float = 0.05
+    """Initial weight of the intrinsic reward."""
+    rho: float = 1e-5
+    """Decay rate of the intrinsic weight: beta_t = beta0 * (1 - rho)^t."""
+    knn_k: int = 5
+    """k of the k-NN state-entropy reward (pre-training and the statent baseline)."""
+    eval_every: int = 10_000
+    """Environment steps between evaluations."""
+    eval_episodes: int = 10
+    """Deterministic episodes per evaluation."""
+    checkpoint_every: int = 10_000
+    """Environment steps between checkpoints (also written at every feedback session)."""
+    max_episode_steps: int = 500
+    """Episode time limit (MetaWorld's is 500)."""
+    label_timeout: float = 0.0
+    """Seconds a session waits for labels before training on what it has; 0 waits for all."""
+    device: str = "cpu"
+    """Torch device for the agent and the reward models."""
+    threads: int = 0
+    """Torch CPU threads; 0 keeps torch's default."""
+    progress: bool = True
+    """Show a progress bar."""
+    sac: SACConfig = dataclasses.field(default_factory=SACConfig)
+    """SAC hyperparameters."""
+
+    def resolved_run_dir(self) -> Path:
+        """The run directory, defaulted from task, method and seed."""
+        return self.run_dir or Path("runs") / f"{self.task}-{self.method}-s{self.seed}"

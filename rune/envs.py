@@ -1,0 +1,179 @@
+"""MetaWorld v3 tasks whose every step can be replayed: seeded, float32, with captured physics.
+
+An episode's reset fixes a `TaskState` (which goal variation, where the objects and markers sit);
+each step's full physics state comes from `mujoco.mj_getState`. Together they restore any stored
+step in a fresh environment, with the same observation and the same rendered frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import os
+from typing import Any
+
+import numpy as np
+
+from rune.types import TaskState
+
+
+class UnknownTaskError(ValueError):
+    """A task name that MetaWorld v3 does not have."""
+
+
+def task_names() -> list[str]:
+    """All MetaWorld v3 task names."""
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    return sorted(ALL_V3_ENVIRONMENTS)
+
+
+def check_task(name: str) -> str:
+    """Return `name` if MetaWorld v3 has it; otherwise raise with the closest valid names."""
+    names = task_names()
+    if name in names:
+        return name
+    close = difflib.get_close_matches(name, names, n=3, cutoff=0.4)
+    hint = f" Did you mean {', '.join(close)}?" if close else ""
+    raise UnknownTaskError(
+        f"unknown MetaWorld task {name!r}.{hint} Valid names end in -v3, for example door-close-v3."
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Step:
+    """What one environment step returned, in the project's dtypes."""
+
+    obs: np.ndarray
+    """Observation after the step, (obs_dim,) float32."""
+    reward: float
+    """Ground-truth reward."""
+    success: bool
+    """MetaWorld's success flag for this step."""
+    terminated: bool
+    """True at a terminal state (MetaWorld never terminates; kept for the buffer's bootstrap)."""
+    truncated: bool
+    """True when the episode hit its time limit."""
+
+
+class MetaWorldEnv:
+    """One MetaWorld v3 task, a new goal variation drawn per episode from a seeded generator.
+
+    Uses MetaWorld's public task API (`MT1`, `set_task`) rather than gymnasium's wrapper stack, so
+    episodes end only at the time limit (no auto-termination on success) and resets are seeded by
+    the generator this object owns.
+    """
+
+    def __init__(self, task: str, seed: int, max_episode_steps: int | None = None) -> None:
+        import metaworld
+        import mujoco
+
+        self.task = check_task(task)
+        benchmark = metaworld.MT1(self.task, seed=seed)
+        self._tasks = benchmark.train_tasks
+        self._env = benchmark.train_classes[self.task]()
+        self._rng = np.random.default_rng(seed)
+        self._mujoco = mujoco
+        self._state_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self.max_episode_steps = min(
+            max_episode_steps or self._env.max_path_length, self._env.max_path_length
+        )
+        self.obs_dim = int(np.prod(self._env.observation_space.shape or (0,)))
+        self.act_dim = int(np.prod(self._env.action_space.shape or (0,)))
+        self.physics_dim = int(mujoco.mj_stateSize(self._env.model, self._state_spec))
+        self.task_state: TaskState | None = None
+        self._steps = 0
+
+    @property
+    def model(self) -> Any:
+        """The MuJoCo model (read-only use: rendering)."""
+        return self._env.model
+
+    @property
+    def data(self) -> Any:
+        """The MuJoCo data (read-only use: rendering)."""
+        return self._env.data
+
+    def reset(self) -> np.ndarray:
+        """Start an episode on a freshly drawn goal variation; return the first observation."""
+        index = int(self._rng.integers(len(self._tasks)))
+        self._env.set_task(self._tasks[index])
+        obs, _ = self._env.reset()
+        model = self._env.model
+        self.task_state = TaskState(
+            task=self.task,
+            task_index=index,
+            body_pos=model.body_pos.copy(),
+            body_quat=model.body_quat.copy(),
+            site_pos=model.site_pos.copy(),
+            target_pos=np.asarray(self._env._target_pos, np.float64).copy(),
+        )
+        self._steps = 0
+        return obs.astype(np.float32)
+
+    def step(self, action: np.ndarray) -> Step:
+        """Apply `action` (clipped to [-1, 1]) for one control step."""
+        action = np.clip(np.asarray(action, np.float32), -1.0, 1.0)
+        obs, reward, _, truncated, info = self._env.step(action)
+        self._steps += 1
+        return Step(
+            obs=obs.astype(np.float32),
+            reward=float(reward),
+            success=bool(info["success"]),
+            terminated=False,
+            truncated=bool(truncated) or self._steps >= self.max_episode_steps,
+        )
+
+    def physics_state(self) -> np.ndarray:
+        """The current full physics state, (physics_dim,) float64."""
+        state = np.empty(self.physics_dim, np.float64)
+        self._mujoco.mj_getState(self._env.model, self._env.data, state, self._state_spec)
+        return state
+
+    def restore(self, task_state: TaskState, physics: np.ndarray) -> None:
+        """Put the simulation exactly where a stored step was (for rendering or observing it)."""
+        if task_state.task != self.task:
+            raise ValueError(f"a {task_state.task} state cannot be restored in a {self.task} environment")
+        model, data = self._env.model, self._env.data
+        model.body_pos[:] = task_state.body_pos
+        model.body_quat[:] = task_state.body_quat
+        model.site_pos[:] = task_state.site_pos
+        self._mujoco.mj_setState(model, data, np.asarray(physics, np.float64), self._state_spec)
+        self._mujoco.mj_forward(model, data)
+
+    def observation_at(
+        self, task_state: TaskState, physics: np.ndarray, previous_physics: np.ndarray | None
+    ) -> np.ndarray:
+        """The observation MetaWorld reports at a stored step.
+
+        MetaWorld stacks the current and the previous frame's features and appends the goal, so
+        the previous step's physics is needed too (None at an episode's first step, where
+        MetaWorld repeats the current frame).
+        """
+        # MetaWorld exposes the per-frame features only through this private method.
+        features = self._env._get_curr_obs_combined_no_goal
+        self.restore(task_state, physics)
+        current = features()
+        if previous_physics is not None:
+            self.restore(task_state, previous_physics)
+            previous = features()
+            self.restore(task_state, physics)
+        else:
+            previous = current
+        return np.hstack((current, previous, task_state.target_pos)).astype(np.float32)
+
+    def close(self) -> None:
+        """Release the simulation."""
+        self._env.close()
+
+    def __enter__(self) -> MetaWorldEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def default_gl_backend() -> None:
+    """Choose EGL for MuJoCo's off-screen rendering unless the user already picked a backend."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])

@@ -1,0 +1,61 @@
+"""Stacked MLPs: several same-shaped networks evaluated as one batched matrix product per layer."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+from torch import nn
+
+
+class StackedMLP(nn.Module):
+    """`n` independent MLPs of one shape whose forward pass is one `baddbmm` per layer.
+
+    Input is `(n, batch, in_dim)` (or `(batch, in_dim)`, shared by all members); output is
+    `(n, batch, out_dim)`. Used for SAC's twin critics and the reward-model ensemble, where a loop
+    over members would pay Python and dispatch overhead once per member per layer.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        in_dim: int,
+        hidden: int,
+        out_dim: int,
+        n_hidden_layers: int,
+        generator: torch.Generator,
+        activation: str = "relu",
+    ) -> None:
+        super().__init__()
+        dims = [in_dim] + [hidden] * n_hidden_layers + [out_dim]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in itertools.pairwise(dims):
+            # nn.Linear's default init (kaiming-uniform with a=sqrt(5)), drawn from our generator.
+            bound = 1.0 / math.sqrt(fan_in)
+            weight = (torch.rand(n, fan_in, fan_out, generator=generator) * 2 - 1) * bound
+            bias = (torch.rand(n, 1, fan_out, generator=generator) * 2 - 1) * bound
+            self.weights.append(nn.Parameter(weight))
+            self.biases.append(nn.Parameter(bias))
+        self.n = n
+        self.activation = activation
+
+    def _act(self, x: torch.Tensor) -> torch.Tensor:
+        if self.activation == "leaky_relu":
+            return torch.nn.functional.leaky_relu(x)
+        return torch.relu(x)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Apply every member: `(n, B, in)` or shared `(B, in)` to `(n, B, out)`."""
+        last = len(self.weights) - 1
+        for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if x.dim() == 2:
+                # Shared input: one (B, in) x (in, n*out) matmul instead of n copies of the input.
+                w = weight.permute(1, 0, 2).reshape(weight.shape[1], -1)
+                x = (x @ w).view(x.shape[0], self.n, -1).transpose(0, 1) + bias
+            else:
+                x = torch.baddbmm(bias, x, weight)
+            if i < last:
+                x = self._act(x)
+        return x

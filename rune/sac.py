@@ -1,0 +1,266 @@
+"""Soft actor-critic with twin critics evaluated as one stacked network.
+
+The maths is split the way the update is: `update_critic` and `update_actor_and_alpha` each take a
+batch and return a small stats record. The critic's target reward is `r_ext + beta * r_int`, so an
+intrinsic bonus (RUNE's ensemble std, or a baseline's) needs no change here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from rune.nets import StackedMLP
+
+LOG_2 = math.log(2.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """SAC hyperparameters; defaults are the paper's SAC table for MetaWorld."""
+
+    hidden: int = 256
+    """Units per hidden layer of actor and critics."""
+    n_hidden_layers: int = 3
+    """Hidden layers of actor and critics."""
+    batch_size: int = 512
+    """Transitions per gradient step."""
+    actor_lr: float = 3e-4
+    """Actor learning rate."""
+    critic_lr: float = 3e-4
+    """Critic learning rate."""
+    alpha_lr: float = 1e-4
+    """Temperature learning rate."""
+    init_temperature: float = 0.1
+    """Initial entropy temperature alpha (learned)."""
+    gamma: float = 0.99
+    """Discount."""
+    tau: float = 0.005
+    """Polyak averaging rate of the target critics."""
+    target_update_every: int = 2
+    """Critic updates between target-critic updates."""
+    log_std_min: float = -5.0
+    """Lower bound of the actor's log standard deviation."""
+    log_std_max: float = 2.0
+    """Upper bound of the actor's log standard deviation."""
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    """Adam's (beta1, beta2) for all three optimisers."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Batch:
+    """A minibatch of transitions as tensors on the agent's device."""
+
+    obs: torch.Tensor
+    """(B, obs_dim) float32."""
+    act: torch.Tensor
+    """(B, act_dim) float32."""
+    next_obs: torch.Tensor
+    """(B, obs_dim) float32."""
+    ext_reward: torch.Tensor
+    """(B,) extrinsic reward: the learned reward, or the true one."""
+    int_reward: torch.Tensor
+    """(B,) intrinsic reward; scaled by beta in the critic target."""
+    not_done: torch.Tensor
+    """(B,) 0.0 where the transition reached a terminal state, else 1.0."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CriticStats:
+    """What one critic update measured."""
+
+    critic_loss: float
+    """Sum of the twin critics' mean squared TD errors."""
+    q_mean: float
+    """Mean Q over the batch and both critics."""
+    target_mean: float
+    """Mean TD target."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ActorStats:
+    """What one actor-and-temperature update measured."""
+
+    actor_loss: float
+    """alpha * log pi - min Q, averaged over the batch."""
+    alpha: float
+    """Temperature after the update."""
+    entropy: float
+    """Mean of -log pi over the batch."""
+
+
+class Actor(nn.Module):
+    """Tanh-squashed diagonal Gaussian policy."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: SACConfig, generator: torch.Generator) -> None:
+        super().__init__()
+        self.net = StackedMLP(1, obs_dim, config.hidden, 2 * act_dim, config.n_hidden_layers, generator)
+        self.log_std_min = config.log_std_min
+        self.log_std_max = config.log_std_max
+
+    def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pre-squash mean and std for a batch of observations."""
+        mean, log_std = self.net(obs)[0].chunk(2, dim=-1)
+        # Soft bounds keep gradients alive at the edges (as pytorch_sac does).
+        log_std = torch.tanh(log_std)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1)
+        return mean, log_std.exp()
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised action sample and its log-probability, (B, act_dim) and (B,)."""
+        mean, std = self.distribution(obs)
+        noise = torch.randn(mean.shape, generator=generator, device=mean.device)
+        u = mean + std * noise
+        log_prob = (-0.5 * noise.pow(2) - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
+        # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), numerically stable.
+        log_prob = log_prob - (2 * (LOG_2 - u - nn.functional.softplus(-2 * u))).sum(-1)
+        return torch.tanh(u), log_prob
+
+    def act(self, obs: torch.Tensor, generator: torch.Generator | None, deterministic: bool) -> torch.Tensor:
+        """Actions for acting in the environment, without gradients."""
+        with torch.no_grad():
+            mean, std = self.distribution(obs)
+            if deterministic or generator is None:
+                return torch.tanh(mean)
+            noise = torch.randn(mean.shape, generator=generator, device=mean.device)
+            return torch.tanh(mean + std * noise)
+
+
+class SAC:
+    """The agent: actor, twin critics with targets, learned temperature and their optimisers."""
+
+    def __init__(
+        self, obs_dim: int, act_dim: int, config: SACConfig, device: torch.device, seed: int
+    ) -> None:
+        self.config = config
+        self.device = device
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        init = torch.Generator().manual_seed(seed)
+        self.generator = torch.Generator(device=device).manual_seed(seed + 1)
+        self.actor = Actor(obs_dim, act_dim, config, init).to(device)
+        self.critic = self._new_critic(init)
+        self.critic_target = self._new_critic(init)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.log_alpha = torch.tensor(math.log(config.init_temperature), device=device, requires_grad=True)
+        self.target_entropy = -float(act_dim)
+        self.actor_opt = self._adam(self.actor.parameters(), config.actor_lr)
+        self.critic_opt = self._adam(self.critic.parameters(), config.critic_lr)
+        self.alpha_opt = self._adam([self.log_alpha], config.alpha_lr)
+        self.critic_updates = 0
+
+    def _new_critic(self, generator: torch.Generator) -> StackedMLP:
+        c = self.config
+        net = StackedMLP(2, self.obs_dim + self.act_dim, c.hidden, 1, c.n_hidden_layers, generator)
+        return net.to(self.device)
+
+    def _adam(self, params: object, lr: float) -> torch.optim.Adam:
+        return torch.optim.Adam(params, lr=lr, betas=self.config.adam_betas)  # type: ignore[arg-type]
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        """Current temperature."""
+        return self.log_alpha.exp()
+
+    def reset_critic(self) -> None:
+        """Fresh critics and critic optimiser (PEBBLE does this after pre-training); the actor stays."""
+        init = torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=self.generator)))
+        self.critic = self._new_critic(init)
+        self.critic_target = self._new_critic(init)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.critic_opt = self._adam(self.critic.parameters(), self.config.critic_lr)
+
+    def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        """Actions for observations (B, obs_dim) or (obs_dim,)."""
+        single = obs.dim() == 1
+        actions = self.actor.act(obs.view(-1, self.obs_dim), self.generator, deterministic)
+        return actions[0] if single else actions
+
+    def update_critic(self, batch: Batch, beta: float) -> CriticStats:
+        """One TD step on both critics towards r_ext + beta * r_int + gamma * soft V(s')."""
+        with torch.no_grad():
+            next_act, next_log_prob = self.actor.sample(batch.next_obs, self.generator)
+            target_q = self.critic_target(torch.cat([batch.next_obs, next_act], -1)).amin(0).squeeze(-1)
+            soft_v = target_q - self.alpha * next_log_prob
+            reward = batch.ext_reward + beta * batch.int_reward
+            target = reward + self.config.gamma * batch.not_done * soft_v
+        q = self.critic(torch.cat([batch.obs, batch.act], -1)).squeeze(-1)
+        loss = (q - target).pow(2).mean(-1).sum()
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+        self.critic_updates += 1
+        if self.critic_updates % self.config.target_update_every == 0:
+            self._soft_update_target()
+        return CriticStats(loss.item(), q.detach().mean().item(), target.mean().item())
+
+    def _soft_update_target(self) -> None:
+        with torch.no_grad():
+            online: list[torch.Tensor] = list(self.critic.parameters())
+            target: list[torch.Tensor] = list(self.critic_target.parameters())
+            torch._foreach_lerp_(target, online, self.config.tau)
+
+    def update_actor_and_alpha(self, batch: Batch) -> ActorStats:
+        """One policy step on min-Q minus entropy, then one temperature step."""
+        action, log_prob = self.actor.sample(batch.obs, self.generator)
+        # The actor's gradient needs dQ/da only: freezing critic weights skips their gradients.
+        self.critic.requires_grad_(False)
+        q = self.critic(torch.cat([batch.obs, action], -1)).amin(0).squeeze(-1)
+        self.critic.requires_grad_(True)
+        alpha = self.alpha.detach()
+        actor_loss = (alpha * log_prob - q).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        alpha_loss = (self.alpha * (-log_prob.detach() - self.target_entropy)).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+        return ActorStats(actor_loss.item(), self.alpha.item(), -log_prob.detach().mean().item())
+
+    def update(self, batch: Batch, beta: float = 0.0) -> tuple[CriticStats, ActorStats]:
+        """One full gradient step: critic, then actor and temperature."""
+        return self.update_critic(batch, beta), self.update_actor_and_alpha(batch)
+
+    def state_dict(self) -> dict[str, object]:
+        """Everything needed to continue training exactly, optimiser state and RNG included."""
+        return {
+            "config": dataclasses.asdict(self.config),
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "alpha_opt": self.alpha_opt.state_dict(),
+            "critic_updates": self.critic_updates,
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        """Inverse of `state_dict`."""
+        self.actor.load_state_dict(state["actor"])  # type: ignore[arg-type]
+        self.critic.load_state_dict(state["critic"])  # type: ignore[arg-type]
+        self.critic_target.load_state_dict(state["critic_target"])  # type: ignore[arg-type]
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])  # type: ignore[arg-type]
+        self.actor_opt.load_state_dict(state["actor_opt"])  # type: ignore[arg-type]
+        self.critic_opt.load_state_dict(state["critic_opt"])  # type: ignore[arg-type]
+        self.alpha_opt.load_state_dict(state["alpha_opt"])  # type: ignore[arg-type]
+        self.critic_updates = int(state["critic_updates"])  # type: ignore[call-overload]
+        self.generator.set_state(state["generator"])  # type: ignore[arg-type]
+
+    def save(self, path: Path) -> None:
+        """Write a checkpoint atomically."""
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        tmp.replace(path)
+
+    def load(self, path: Path) -> None:
+        """Read a checkpoint written by `save`."""
+        self.load_state_dict(torch.load(path, map_location=self.device, weights_only=False))

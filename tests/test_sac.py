@@ -1,0 +1,89 @@
+import dataclasses
+
+import torch
+
+from rune.sac import SAC, Batch, SACConfig
+
+SMALL = SACConfig(hidden=32, n_hidden_layers=2, batch_size=64)
+
+
+def _batch(seed: int, size: int = 64) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        obs=torch.randn(size, 5, generator=g),
+        act=torch.rand(size, 2, generator=g) * 2 - 1,
+        next_obs=torch.randn(size, 5, generator=g),
+        ext_reward=torch.randn(size, generator=g),
+        int_reward=torch.rand(size, generator=g),
+        not_done=torch.ones(size),
+    )
+
+
+def _agent(seed: int = 0, config: SACConfig = SMALL) -> SAC:
+    return SAC(5, 2, config, torch.device("cpu"), seed=seed)
+
+
+def test_critic_update_lowers_the_loss_on_a_fixed_batch() -> None:
+    agent, batch = _agent(), _batch(0)
+    first = agent.update_critic(batch, beta=0.1).critic_loss
+    for _ in range(30):
+        last = agent.update_critic(batch, beta=0.1).critic_loss
+    assert last < first
+
+
+def test_intrinsic_reward_enters_the_target_scaled_by_beta() -> None:
+    batch = dataclasses.replace(_batch(0), int_reward=torch.full((64,), 2.0))
+    plain = _agent().update_critic(batch, beta=0.0).target_mean
+    bonus = _agent().update_critic(batch, beta=0.5).target_mean
+    assert abs((bonus - plain) - 1.0) < 1e-5
+
+
+def test_same_seed_same_parameters_after_updates() -> None:
+    def train(seed: int) -> list[torch.Tensor]:
+        agent = _agent(seed)
+        for i in range(5):
+            agent.update(_batch(i), beta=0.05)
+        return [p.detach().clone() for p in [*agent.actor.parameters(), *agent.critic.parameters()]]
+
+    a, b, c = train(0), train(0), train(1)
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not all(torch.equal(x, y) for x, y in zip(a, c, strict=True))
+
+
+def test_actor_step_leaves_critic_weights_and_gradients_alone() -> None:
+    agent = _agent()
+    before = [p.detach().clone() for p in agent.critic.parameters()]
+    agent.update_actor_and_alpha(_batch(0))
+    assert all(torch.equal(p, q) for p, q in zip(agent.critic.parameters(), before, strict=True))
+    assert all(p.grad is None for p in agent.critic.parameters())
+
+
+def test_actions_are_bounded_and_log_std_respects_its_bounds() -> None:
+    agent = _agent()
+    obs = torch.randn(256, 5) * 100
+    actions = agent.act(obs)
+    assert actions.abs().max() <= 1.0
+    _, std = agent.actor.distribution(obs)
+    assert std.log().min() >= SMALL.log_std_min - 1e-5 and std.log().max() <= SMALL.log_std_max + 1e-5
+
+
+def test_checkpoint_round_trip_continues_identically(tmp_path) -> None:
+    agent = _agent()
+    for i in range(3):
+        agent.update(_batch(i))
+    agent.save(tmp_path / "agent.pt")
+    restored = _agent(seed=99)
+    restored.load(tmp_path / "agent.pt")
+    a = agent.update(_batch(7))
+    b = restored.update(_batch(7))
+    assert a == b
+    assert torch.equal(agent.log_alpha, restored.log_alpha)
+
+
+def test_reset_critic_keeps_the_actor() -> None:
+    agent = _agent()
+    actor = [p.detach().clone() for p in agent.actor.parameters()]
+    critic = [p.detach().clone() for p in agent.critic.parameters()]
+    agent.reset_critic()
+    assert all(torch.equal(p, q) for p, q in zip(agent.actor.parameters(), actor, strict=True))
+    assert not all(torch.equal(p, q) for p, q in zip(agent.critic.parameters(), critic, strict=True))
