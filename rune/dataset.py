@@ -1,0 +1,617 @@
+"""Labelled pairs as files: export a run, load a dataset for offline training, import one into a run.
+
+The format follows the file name (the contract is in DESIGN.md):
+
+- `.npz`, for training: `obs0`, `act0`, `obs1`, `act1` (float32, N x H x dim), `label` (float32, N:
+  P[segment 1 preferred]), `true_return0`, `true_return1` (float32, N, NaN where unknown),
+  `annotator`, `source` (str, N) and `meta` (a JSON string: task, segment_length, run_id,
+  schema_version, created_at). Skipped queries are left out. Two extra keys, `true_reward0` and
+  `true_reward1` (float32, N x H), keep the per-step ground truth so an import loses nothing a
+  reward model can use; readers that only know the contract keys can ignore them.
+- `.jsonl`, for reading and for other tools: one object per answered query, skips included, with
+  the contract's fields (`query_id`, `session`, `segment0_id`, `segment1_id`, `choice`, `label`
+  (null for a skip), `annotator`, `source`, `created_at`, `seconds`, `score`, `true_return0`,
+  `true_return1`), plus `mean_pref`, `disagreement`, `run_id`, `task`, `schema_version`, and the
+  segments themselves as nested lists: `obs0`, `act0`, `obs1`, `act1`, `true_reward0`,
+  `true_reward1`. Carrying the segments makes a JSONL file self-contained: it loads into the same
+  `PreferenceDataset` and imports like an NPZ, at several times the NPZ's size (prefer NPZ for
+  large datasets). Unknown numbers are null.
+
+Neither format holds physics or task states, so an imported run's segments cannot be re-rendered:
+their `physics` has zero columns and their task state is empty (`task_index` -1). They train a
+reward model exactly as the originals do.
+
+`schema_version` here is the dataset format's version (`DATASET_SCHEMA_VERSION`), not the store's.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime
+import functools
+import json
+import math
+import os
+import sys
+import zipfile
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import IO, Any, cast
+
+import numpy as np
+
+from rune.store import NewQuery, Run, Store, StoreError
+from rune.types import CHOICE_TO_LABEL, Choice, Label, Query, Segment, Source, TaskState
+
+DATASET_SCHEMA_VERSION = 1
+"""Version of the file formats above; a loader refuses files from a newer version."""
+
+IMPORT_HOLDER = "import"
+"""The holder recorded on imported labels (their annotator and source are kept)."""
+
+_LABEL_TO_CHOICE: dict[float, Choice] = {v: c for c, v in CHOICE_TO_LABEL.items() if v is not None}
+_NPZ_KEYS = (
+    "obs0", "act0", "obs1", "act1", "label", "true_return0", "true_return1", "annotator", "source", "meta",
+)  # fmt: skip
+"""The keys DESIGN.md promises; `true_reward0` and `true_reward1` are optional on reading."""
+_JSONL_KEYS = (
+    "query_id", "session", "segment0_id", "segment1_id", "choice", "label", "annotator", "source",
+    "created_at", "run_id", "task", "schema_version", "obs0", "act0", "obs1", "act1",
+)  # fmt: skip
+
+
+class DatasetError(Exception):
+    """A dataset could not be written or read; the message is one line naming the problem and the fix."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetMeta:
+    """Where a dataset came from."""
+
+    task: str
+    """MetaWorld task of the segments."""
+    segment_length: int
+    """Steps per segment, H."""
+    run_id: str
+    """The run the labels were given in."""
+    schema_version: int
+    """Dataset format version, `DATASET_SCHEMA_VERSION` when written."""
+    created_at: str
+    """ISO 8601 UTC time the dataset was written (for JSONL: its newest label's time)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PreferenceDataset:
+    """Labelled segment pairs as arrays, ready for Bradley-Terry reward training; no skips."""
+
+    obs0: np.ndarray
+    """Left segments' observations, (N, H, obs_dim) float32."""
+    act0: np.ndarray
+    """Left segments' actions, (N, H, act_dim) float32."""
+    obs1: np.ndarray
+    """Right segments' observations, (N, H, obs_dim) float32."""
+    act1: np.ndarray
+    """Right segments' actions, (N, H, act_dim) float32."""
+    label: np.ndarray
+    """P[segment 1 preferred]: 0.0, 0.5 or 1.0, (N,) float32."""
+    true_return0: np.ndarray
+    """Left segments' ground-truth returns, (N,) float32, NaN where unknown."""
+    true_return1: np.ndarray
+    """Right segments' ground-truth returns, (N,) float32, NaN where unknown."""
+    true_reward0: np.ndarray
+    """Left segments' per-step ground-truth rewards, (N, H) float32, NaN where unknown."""
+    true_reward1: np.ndarray
+    """Right segments' per-step ground-truth rewards, (N, H) float32, NaN where unknown."""
+    annotator: np.ndarray
+    """Who gave each label, (N,) str."""
+    source: np.ndarray
+    """`human` or `scripted` for each label, (N,) str."""
+    meta: DatasetMeta
+    """Where the labels came from."""
+
+    def __post_init__(self) -> None:
+        n = len(self.label)
+        for name in ("obs0", "act0", "obs1", "act1"):
+            array = getattr(self, name)
+            if array.ndim != 3 or array.dtype != np.float32 or len(array) != n:
+                raise ValueError(f"{name} must be ({n}, H, dim) float32, got {array.shape} {array.dtype}")
+        if self.obs0.shape != self.obs1.shape or self.act0.shape != self.act1.shape:
+            raise ValueError(
+                f"left and right segments differ in shape: {self.obs0.shape} vs {self.obs1.shape}"
+            )
+        expected = dict.fromkeys(("label", "true_return0", "true_return1", "annotator", "source"), (n,))
+        expected.update(true_reward0=self.obs0.shape[:2], true_reward1=self.obs0.shape[:2])
+        for name, shape in expected.items():
+            if getattr(self, name).shape != shape:
+                raise ValueError(f"{name} must have shape {shape}, got {getattr(self, name).shape}")
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every per-pair array by name, as the NPZ file holds them."""
+        return {name: getattr(self, name) for name in _ARRAY_FIELDS}
+
+    def take(self, index: np.ndarray | Sequence[int]) -> PreferenceDataset:
+        """The pairs at `index`, as a dataset with the same meta."""
+        return PreferenceDataset(
+            **{name: array[index] for name, array in self.arrays().items()}, meta=self.meta
+        )
+
+    def iter_batches(self, batch_size: int, rng: np.random.Generator) -> Iterator[PreferenceDataset]:
+        """One epoch of shuffled minibatches (the last one may be smaller)."""
+        order = rng.permutation(len(self))
+        for start in range(0, len(self), batch_size):
+            yield self.take(order[start : start + batch_size])
+
+
+_ARRAY_FIELDS = tuple(field.name for field in dataclasses.fields(PreferenceDataset) if field.name != "meta")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Pair:
+    """One answered query with its label and both segments: what each format holds per record."""
+
+    query: Query
+    label: Label
+    segment0: Segment
+    segment1: Segment
+
+
+# Export.
+
+
+def export_dataset(run_dir: Path, out: Path, run_id: str | None = None) -> int:
+    """Write a run's answered queries to `out` (.npz or .jsonl); returns how many records were written.
+
+    Args:
+        run_dir: The run directory (or its store file).
+        out: The file to write; its suffix picks the format. Written whole or not at all.
+        run_id: The run to export; None picks the store's only run.
+
+    Raises:
+        StoreError: The store is missing, unreadable or newer than this code.
+        DatasetError: Unknown suffix, nothing labelled yet, or `out` cannot be written.
+    """
+    write = _writer(Path(out))
+    with Store.open(run_dir, create=False) as store:
+        run = _pick_run(store, run_id)
+        pairs = _read_pairs(store, run.id)
+    if not pairs:
+        raise DatasetError(
+            f"run {run.id!r} has no labels yet: label queries in rune serve or train with a scripted teacher"
+        )
+    _check_shapes(pairs, f"run {run.id!r}")
+    first = pairs[0].segment0
+    now = datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds")
+    meta = DatasetMeta(first.task_state.task, first.length, run.id, DATASET_SCHEMA_VERSION, now)
+    return write(pairs, meta, Path(out))
+
+
+def _writer(out: Path) -> Callable[[list[_Pair], DatasetMeta, Path], int]:
+    writers = {".npz": _write_npz, ".jsonl": _write_jsonl}
+    if out.suffix not in writers:
+        raise DatasetError(
+            f"cannot tell the format of {out}: name the output .npz (training) or .jsonl (reading)"
+        )
+    return writers[out.suffix]
+
+
+def _pick_run(store: Store, run_id: str | None) -> Run:
+    runs = store.runs()
+    found = ", ".join(run.id for run in runs) or "none"
+    chosen = [run for run in runs if run.id == run_id] if run_id is not None else runs
+    if run_id is not None and not chosen:
+        raise DatasetError(f"no run {run_id!r} in {store.path}: the runs there are {found}")
+    if len(chosen) != 1:
+        raise DatasetError(
+            f"{store.path} must hold exactly one run to export, it holds: {found}; pass run_id"
+        )
+    return chosen[0]
+
+
+def _read_pairs(store: Store, run_id: str) -> list[_Pair]:
+    segment = functools.cache(store.get_segment)  # a segment is often in several queries
+    return [
+        _Pair(lq.query, lq.label, segment(lq.query.segment0_id), segment(lq.query.segment1_id))
+        for lq in store.labelled_queries(run_id)
+    ]
+
+
+def _check_shapes(pairs: list[_Pair], what: str) -> None:
+    shapes = {(s.obs.shape, s.act.shape) for p in pairs for s in (p.segment0, p.segment1)}
+    if len(shapes) != 1:
+        raise DatasetError(
+            f"{what} mixes segment shapes {sorted(shapes)}: they cannot be stacked into arrays"
+        )
+
+
+def _write_atomically(out: Path, write: Callable[[IO[bytes]], object]) -> None:
+    """Write through a temporary file beside `out`, so a failed export leaves no half-written file."""
+    temporary = out.with_name(f".{out.name}.tmp")
+    try:
+        with open(temporary, "wb") as file:
+            write(file)
+        os.replace(temporary, out)
+    except BaseException as error:
+        with contextlib.suppress(OSError):
+            temporary.unlink(missing_ok=True)
+        if isinstance(error, OSError):
+            raise DatasetError(
+                f"cannot write {out}: {error.strerror or error}: choose a writable path"
+            ) from None
+        raise
+
+
+def _write_npz(pairs: list[_Pair], meta: DatasetMeta, out: Path) -> int:
+    dataset = _to_dataset(pairs, meta)
+    if not len(dataset):
+        raise DatasetError(
+            f"every label of run {meta.run_id!r} is a skip: nothing to train on (.jsonl keeps skips)"
+        )
+    # Any: numpy's stubs mistake **arrays for its allow_pickle flag.
+    arrays: dict[str, Any] = {**dataset.arrays(), "meta": np.array(json.dumps(dataclasses.asdict(meta)))}
+    _write_atomically(out, lambda file: np.savez(file, **arrays))
+    return len(dataset)
+
+
+def _finite(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+def _jsonl_record(pair: _Pair, meta: DatasetMeta) -> dict[str, Any]:
+    query, label, s0, s1 = pair.query, pair.label, pair.segment0, pair.segment1
+    return {
+        "query_id": query.id,
+        "session": query.session,
+        "segment0_id": query.segment0_id,
+        "segment1_id": query.segment1_id,
+        "choice": label.choice,
+        "label": label.value,
+        "annotator": label.annotator,
+        "source": label.source,
+        "created_at": label.created_at,
+        "seconds": _finite(label.seconds),
+        "score": _finite(query.score),
+        "mean_pref": _finite(query.mean_pref),
+        "disagreement": _finite(query.disagreement),
+        "true_return0": _finite(s0.true_return),
+        "true_return1": _finite(s1.true_return),
+        "run_id": meta.run_id,
+        "task": meta.task,
+        "schema_version": meta.schema_version,
+        "obs0": s0.obs.tolist(),
+        "act0": s0.act.tolist(),
+        "obs1": s1.obs.tolist(),
+        "act1": s1.act.tolist(),
+        "true_reward0": [_finite(r) for r in s0.true_reward.tolist()],
+        "true_reward1": [_finite(r) for r in s1.true_reward.tolist()],
+    }
+
+
+def _write_jsonl(pairs: list[_Pair], meta: DatasetMeta, out: Path) -> int:
+    lines = [json.dumps(_jsonl_record(pair, meta), allow_nan=False) + "\n" for pair in pairs]
+    _write_atomically(out, lambda file: file.write("".join(lines).encode("utf-8")))
+    return len(lines)
+
+
+# Loading.
+
+
+def load_dataset(path: Path) -> PreferenceDataset:
+    """Read a dataset written by `export_dataset` (either format) for offline reward training.
+
+    Raises:
+        DatasetError: The file is missing, of an unknown format, malformed, or from a newer rune.
+    """
+    path = _dataset_path(path)
+    if path.suffix == ".npz":
+        return _read_npz(path)
+    meta, pairs = _read_jsonl(path)
+    return _to_dataset(pairs, meta)
+
+
+def _dataset_path(path: Path) -> Path:
+    path = Path(path)
+    if path.suffix not in (".npz", ".jsonl"):
+        raise DatasetError(
+            f"cannot tell the format of {path}: rune reads the .npz or .jsonl files of rune export"
+        )
+    if not path.is_file():
+        raise DatasetError(f"no dataset at {path}: check the path")
+    return path
+
+
+def _to_dataset(pairs: list[_Pair], meta: DatasetMeta) -> PreferenceDataset:
+    """The pairs that are not skips, stacked; `pairs` is not empty and its segments share shapes."""
+    kept = [p for p in pairs if p.label.value is not None]
+    obs_shape, act_shape = pairs[0].segment0.obs.shape, pairs[0].segment0.act.shape
+
+    def column(get: Callable[[_Pair], Any], dtype: Any, shape: tuple[int, ...] = ()) -> np.ndarray:
+        return np.array([get(p) for p in kept], dtype=dtype).reshape(len(kept), *shape)
+
+    return PreferenceDataset(
+        obs0=column(lambda p: p.segment0.obs, np.float32, obs_shape),
+        act0=column(lambda p: p.segment0.act, np.float32, act_shape),
+        obs1=column(lambda p: p.segment1.obs, np.float32, obs_shape),
+        act1=column(lambda p: p.segment1.act, np.float32, act_shape),
+        label=column(lambda p: p.label.value, np.float32),
+        true_return0=column(lambda p: p.segment0.true_return, np.float32),
+        true_return1=column(lambda p: p.segment1.true_return, np.float32),
+        true_reward0=column(lambda p: p.segment0.true_reward, np.float32, obs_shape[:1]),
+        true_reward1=column(lambda p: p.segment1.true_reward, np.float32, obs_shape[:1]),
+        annotator=column(lambda p: p.label.annotator, np.str_),
+        source=column(lambda p: p.label.source, np.str_),
+        meta=meta,
+    )
+
+
+def _parse_meta(fields: dict[str, Any], where: Path) -> DatasetMeta:
+    meta = DatasetMeta(
+        task=str(fields["task"]),
+        segment_length=int(fields["segment_length"]),
+        run_id=str(fields["run_id"]),
+        schema_version=int(fields["schema_version"]),
+        created_at=str(fields["created_at"]),
+    )
+    if meta.schema_version > DATASET_SCHEMA_VERSION:
+        raise DatasetError(
+            f"{where} has dataset schema version {meta.schema_version}, newer than this rune's "
+            f"{DATASET_SCHEMA_VERSION}: upgrade rune-hitl to read it"
+        )
+    return meta
+
+
+def _malformed(where: str, error: Exception) -> DatasetError:
+    problem = f"missing {error}" if isinstance(error, KeyError) else str(error).splitlines()[0]
+    return DatasetError(f"{where} is malformed ({problem}): is it a file written by rune export?")
+
+
+_NPZ_ERRORS = (OSError, EOFError, zipfile.BadZipFile, KeyError, TypeError, ValueError, IndexError)
+
+
+def _read_npz(path: Path) -> PreferenceDataset:
+    try:
+        # An .npz is a zip archive; anything else would reach np.load's pickle and .npy paths.
+        if not zipfile.is_zipfile(path):
+            raise ValueError("not an .npz archive")
+        with np.load(path, allow_pickle=False) as loaded:
+            arrays = {key: loaded[key] for key in loaded.files}
+        missing = [key for key in _NPZ_KEYS if key not in arrays]
+        if missing:
+            raise ValueError(f"no arrays {', '.join(missing)}")
+        meta = _parse_meta(json.loads(str(arrays["meta"])), path)
+        unknown = np.full((len(arrays["label"]), meta.segment_length), np.nan)
+        floats = [name for name in _ARRAY_FIELDS if name not in ("annotator", "source")]
+        return PreferenceDataset(
+            **{name: np.asarray(arrays.get(name, unknown), np.float32) for name in floats},
+            annotator=np.asarray(arrays["annotator"], np.str_),
+            source=np.asarray(arrays["source"], np.str_),
+            meta=meta,
+        )
+    except _NPZ_ERRORS as error:
+        raise _malformed(str(path), error) from None
+
+
+def _read_jsonl(path: Path) -> tuple[DatasetMeta, list[_Pair]]:
+    try:
+        lines = [
+            (n, line)
+            for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+            if line.strip()
+        ]
+    except (OSError, UnicodeDecodeError) as error:
+        raise _malformed(str(path), error) from None
+    if not lines:
+        raise DatasetError(f"{path} holds no labelled pairs: export a run that has labels")
+    pairs: list[_Pair] = []
+    meta: DatasetMeta | None = None
+    for number, line in lines:
+        try:
+            record = json.loads(line)
+            pairs.append(_jsonl_pair(record))
+            # Every record repeats the run's fields; the first one speaks for the file.
+            meta = meta or _parse_meta(
+                {**record, "segment_length": len(record["obs0"]), "created_at": ""}, path
+            )
+        except (KeyError, TypeError, ValueError, AttributeError) as error:
+            raise _malformed(f"{path} line {number}", error) from None
+    assert meta is not None
+    _check_shapes(pairs, str(path))
+    return dataclasses.replace(meta, created_at=max(pair.label.created_at for pair in pairs)), pairs
+
+
+def _number(value: Any) -> float:
+    return math.nan if value is None else float(value)
+
+
+def _unrenderable_segment(task: str, obs: Any, act: Any, true_reward: Any | None) -> Segment:
+    """A segment from a file: arrays as given, no physics or task state to replay it with."""
+    obs, act = np.asarray(obs, np.float32), np.asarray(act, np.float32)
+    rewards = np.full(len(obs), math.nan) if true_reward is None else true_reward
+    empty = TaskState(task, -1, np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0))
+    return Segment(
+        obs=obs,
+        act=act,
+        true_reward=np.array([math.nan if r is None else r for r in rewards], np.float32),
+        physics=np.zeros((len(obs), 0)),
+        task_state=empty,
+        episode=-1,
+        start=0,
+    )
+
+
+def _jsonl_pair(record: dict[str, Any]) -> _Pair:
+    missing = [key for key in _JSONL_KEYS if key not in record]
+    if missing:
+        raise KeyError(", ".join(missing))
+    choice = record["choice"]
+    if record["label"] != CHOICE_TO_LABEL.get(choice):
+        raise ValueError(f"label {record['label']} does not match choice {choice!r}")
+
+    def segment(k: int) -> Segment:
+        return _unrenderable_segment(
+            str(record["task"]), record[f"obs{k}"], record[f"act{k}"], record.get(f"true_reward{k}")
+        )
+
+    query = Query(
+        id=int(record["query_id"]),
+        run_id=str(record["run_id"]),
+        session=int(record["session"]),
+        segment0_id=int(record["segment0_id"]),
+        segment1_id=int(record["segment1_id"]),
+        score=_number(record.get("score")),
+        mean_pref=_number(record.get("mean_pref", 0.5)),
+        disagreement=_number(record.get("disagreement", 0.0)),
+        status="answered",
+    )
+    label = Label(
+        query_id=query.id,
+        choice=choice,
+        annotator=str(record["annotator"]),
+        source=record["source"],
+        created_at=str(record["created_at"]),
+        seconds=_number(record.get("seconds")),
+    )
+    return _Pair(query, label, segment(0), segment(1))
+
+
+def _npz_pair(dataset: PreferenceDataset, i: int) -> _Pair:
+    """Row `i` of an NPZ as a record; an NPZ keeps no ids, sessions or timings, so rows are numbered."""
+
+    def segment(k: int) -> Segment:
+        obs, act, rewards = (getattr(dataset, f"{name}{k}")[i] for name in ("obs", "act", "true_reward"))
+        return _unrenderable_segment(dataset.meta.task, obs, act, rewards)
+
+    query = Query(
+        id=i,
+        run_id=dataset.meta.run_id,
+        session=0,
+        segment0_id=2 * i,
+        segment1_id=2 * i + 1,
+        score=math.nan,
+        mean_pref=0.5,
+        disagreement=0.0,
+        status="answered",
+    )
+    label_value = float(dataset.label[i])
+    if label_value not in _LABEL_TO_CHOICE:
+        raise ValueError(f"label must be 0, 0.5 or 1, got {label_value}")
+    label = Label(
+        query_id=i,
+        choice=_LABEL_TO_CHOICE[label_value],
+        annotator=str(dataset.annotator[i]),
+        source=cast(Source, str(dataset.source[i])),  # Label checks it
+        created_at=dataset.meta.created_at,
+        seconds=math.nan,
+    )
+    return _Pair(query, label, segment(0), segment(1))
+
+
+def _read_records(path: Path) -> tuple[DatasetMeta, list[_Pair]]:
+    """A dataset file's records for an import, JSONL skips included."""
+    path = _dataset_path(path)
+    if path.suffix == ".jsonl":
+        return _read_jsonl(path)
+    dataset = _read_npz(path)
+    try:
+        pairs = [_npz_pair(dataset, i) for i in range(len(dataset))]
+    except ValueError as error:
+        raise _malformed(str(path), error) from None
+    if not pairs:
+        raise DatasetError(f"{path} holds no labelled pairs: export a run that has labels")
+    return dataset.meta, pairs
+
+
+# Import.
+
+
+def import_dataset(path: Path, run_dir: Path, run_id: str | None = None) -> int:
+    """Seed a run in `run_dir` with a dataset's segments, queries and labels; returns how many labels.
+
+    The file is read and checked whole before the store is touched, and everything is written in
+    one transaction, so a refused import changes nothing. Imported sessions are closed: their labels
+    are final, and a trainer resuming the run asks its next queries in `last_session + 1`.
+
+    Args:
+        path: A file written by `export_dataset`.
+        run_dir: The run directory to seed (created if missing).
+        run_id: The run to create or seed; None keeps the dataset's run id.
+
+    Raises:
+        DatasetError: The file is unreadable or malformed, or the run already has labels.
+        StoreError: The store is unusable.
+    """
+    meta, pairs = _read_records(Path(path))
+    run_id = meta.run_id if run_id is None else run_id
+    with Store.open(run_dir) as store, store.transaction():
+        _prepare_run(store, run_id, meta, Path(path))
+        _write_pairs(store, run_id, pairs)
+        store.add_event(run_id, "import", f"imported {_count(len(pairs), 'label')} from {path}")
+    return len(pairs)
+
+
+def _prepare_run(store: Store, run_id: str, meta: DatasetMeta, path: Path) -> None:
+    if store.get_run(run_id) is None:
+        config = {"task": meta.task, "segment_length": meta.segment_length, "imported_from": str(path)}
+        store.create_run(run_id, config)
+    elif (count := store.count_labels(run_id)) > 0:
+        labels = _count(count, "label")
+        raise DatasetError(
+            f"{store.path} already has {labels} for run {run_id!r}: import into a new run directory"
+        )
+
+
+def _write_pairs(store: Store, run_id: str, pairs: list[_Pair]) -> None:
+    stored: dict[int, int] = {}  # the file's segment id -> the store's
+
+    def segment_id(file_id: int, segment: Segment) -> int:
+        if file_id not in stored:
+            stored[file_id] = store.add_segment(run_id, segment)
+        return stored[file_id]
+
+    for pair in pairs:
+        query = pair.query
+        new = NewQuery(
+            segment_id(query.segment0_id, pair.segment0),
+            segment_id(query.segment1_id, pair.segment1),
+            query.score,
+            query.mean_pref,
+            query.disagreement,
+        )
+        [query_id] = store.add_queries(run_id, query.session, [new])
+        store.record_label(dataclasses.replace(pair.label, query_id=query_id), IMPORT_HOLDER)
+    for session in sorted({pair.query.session for pair in pairs}):
+        store.close_session(run_id, session)
+
+
+# Command-line entry points.
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
+def _run_command(command: str, action: Callable[[], str]) -> int:
+    try:
+        message = action()
+    except (StoreError, DatasetError) as error:
+        print(f"rune {command}: error: {error}", file=sys.stderr)
+        return 1
+    print(message)
+    return 0
+
+
+def export_main(run_dir: Path, out: Path) -> int:
+    """`rune export RUN_DIR --out FILE`: 0 on success, else 1 with a one-line error on stderr."""
+    return _run_command(
+        "export", lambda: f"wrote {_count(export_dataset(run_dir, out), 'labelled pair')} to {out}"
+    )
+
+
+def import_main(path: Path, run_dir: Path) -> int:
+    """`rune import FILE --run-dir DIR`: 0 on success, else 1 with a one-line error on stderr."""
+    return _run_command(
+        "import", lambda: f"imported {_count(import_dataset(path, run_dir), 'label')} into {run_dir}"
+    )

@@ -1,0 +1,637 @@
+"""The preference store: one SQLite file per run directory, shared by trainer, app and labellers.
+
+Concurrency. SQLite in WAL mode lets readers run beside one writer; every write here is one
+`BEGIN IMMEDIATE` transaction, so a writer takes the lock before it reads what it will change
+(two labellers can never claim the same query) and waits up to the busy timeout for it instead of
+failing. A `Store` holds one connection opened with `check_same_thread=False` and serialises its
+own calls with a re-entrant lock, so one `Store` can serve all of a web server's threads; each
+process (trainer, app, scripted labeller) opens its own. Every method commits before it returns,
+except inside `with store.transaction():`, which commits the whole block at its end.
+
+Schema and hot path. sqlite-utils owns the schema (`rune.store.schema`, ordered migrations); the
+statements a claim or a label runs are plain parametrised SQL, so a reader sees each one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime
+import json
+import math
+import sqlite3
+import threading
+import time
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+from sqlite_utils import Database
+
+from rune.store import schema
+from rune.store.codec import pack_array, pack_task_state, unpack_array, unpack_task_state
+from rune.store.records import (
+    RUN_STATUSES,
+    AnsweredPair,
+    Event,
+    LabelledQuery,
+    Metric,
+    NewQuery,
+    Run,
+    RunStatus,
+    StoreError,
+)
+from rune.types import Choice, Label, Query, Segment, Source
+
+STORE_FILENAME = "store.sqlite"
+"""The store's file name inside a run directory."""
+
+DEFAULT_BUSY_TIMEOUT = 10.0
+"""Seconds a write waits for another process's transaction before giving up."""
+
+DEFAULT_LEASE_SECONDS = 120.0
+"""How long a claimed query stays reserved; a UI renews it by claiming again while shown."""
+
+_STORE_SUFFIXES = (".sqlite", ".sqlite3", ".db")
+
+_QUERY_FIELDS = tuple(field.name for field in dataclasses.fields(Query))
+_QUERY_COLUMNS = ", ".join(f"q.{name}" for name in _QUERY_FIELDS)
+
+
+def store_path(path: str | Path) -> Path:
+    """The store file for `path`: `path` itself if it names a file, else `path/store.sqlite`."""
+    path = Path(path)
+    if path.is_file() or path.suffix in _STORE_SUFFIXES:
+        return path
+    return path / STORE_FILENAME
+
+
+def _iso(unix_seconds: float) -> str:
+    return datetime.datetime.fromtimestamp(unix_seconds, datetime.UTC).isoformat(timespec="milliseconds")
+
+
+def _store_error(file: Path, error: sqlite3.Error) -> StoreError:
+    """SQLite's complaint about `file` as one line saying what to do."""
+    name = getattr(error, "sqlite_errorname", "")
+    if name == "SQLITE_NOTADB":
+        return StoreError(
+            f"{file} is not a SQLite database: point at a run directory or its {STORE_FILENAME}"
+        )
+    if name == "SQLITE_CANTOPEN":
+        return StoreError(f"cannot open {file}: check that its directory exists and is writable")
+    if name in ("SQLITE_BUSY", "SQLITE_LOCKED"):
+        return StoreError(f"{file} stayed locked by another process: try again when it is less busy")
+    return StoreError(f"cannot use {file}: {error}")
+
+
+def _connect(file: Path, busy_timeout: float) -> sqlite3.Connection:
+    conn = sqlite3.connect(file, timeout=busy_timeout, check_same_thread=False)
+    try:
+        conn.execute("PRAGMA foreign_keys=ON")
+        # Upgrading first reads the header and the schema version, so a file that is not a
+        # store, or is a newer one, is refused before anything is written to it.
+        schema.upgrade(Database(conn, execute_plugins=False), str(file))
+        if conn.execute("PRAGMA journal_mode").fetchone()[0] != "wal":
+            conn.execute("PRAGMA journal_mode=wal")
+        # In WAL mode NORMAL loses no committed transaction when a process dies (the WAL is in
+        # the OS cache); only a power cut may lose the last few. FULL would fsync every commit.
+        conn.execute("PRAGMA synchronous=NORMAL")
+    except sqlite3.Error as error:
+        conn.close()
+        raise _store_error(file, error) from None
+    except BaseException:
+        conn.close()
+        raise
+    conn.row_factory = sqlite3.Row
+    return conn
+
+
+def _real(value: float | None) -> float:
+    """A REAL column's value, with NULL read back as NaN: SQLite stores a NaN as NULL."""
+    return math.nan if value is None else float(value)
+
+
+def _to_query(row: sqlite3.Row) -> Query:
+    fields = {name: row[name] for name in _QUERY_FIELDS}
+    return Query(**{**fields, **{name: _real(row[name]) for name in ("score", "mean_pref", "disagreement")}})
+
+
+def _to_labelled(row: sqlite3.Row) -> LabelledQuery:
+    query = _to_query(row)
+    label = Label(
+        query.id, row["choice"], row["annotator"], row["source"], row["labelled_at"], _real(row["seconds"])
+    )
+    return LabelledQuery(query, label)
+
+
+def _to_run(row: sqlite3.Row) -> Run:
+    return Run(**{**dict(row), "config": json.loads(row["config"])})
+
+
+def _to_segment(row: sqlite3.Row) -> Segment:
+    return Segment(
+        obs=unpack_array(row["obs"]),
+        act=unpack_array(row["act"]),
+        true_reward=unpack_array(row["true_reward"]),
+        physics=unpack_array(row["physics"]),
+        task_state=unpack_task_state(row["task_state"]),
+        episode=row["episode"],
+        start=row["start"],
+    )
+
+
+class Store:
+    """A run directory's preference store; open with `Store.open(run_dir)` in a `with` block."""
+
+    def __init__(self, conn: sqlite3.Connection, path: Path) -> None:
+        """Wrap an open, migrated connection; use `Store.open` instead."""
+        self._conn = conn
+        self._lock = threading.RLock()
+        self.path = path
+        """The store file."""
+
+    @classmethod
+    def open(
+        cls, path: str | Path, *, create: bool = True, busy_timeout: float = DEFAULT_BUSY_TIMEOUT
+    ) -> Store:
+        """Open (and upgrade) the store of a run directory, or a store file.
+
+        Args:
+            path: A run directory (its `store.sqlite` is used) or a `.sqlite` file.
+            create: Create the directory and an empty store if missing; if False a missing store
+                is an error, so read-only callers such as export change nothing.
+            busy_timeout: Seconds a write waits for another process's transaction.
+
+        Raises:
+            StoreError: The path is missing (with `create=False`), not a SQLite file, not a rune
+                store, or written by a newer rune.
+        """
+        file = store_path(path)
+        if not file.exists():
+            if not create:
+                raise StoreError(f"no store at {file}: pass a run directory that rune has written to")
+            try:
+                file.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as error:
+                raise StoreError(f"cannot create {file.parent}: {error.strerror}") from None
+        return cls(_connect(file, busy_timeout), file)
+
+    def close(self) -> None:
+        """Close the connection; the store is unusable afterwards."""
+        with self._lock:
+            self._conn.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Store({str(self.path)!r})"
+
+    # Transactions and reads.
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[None]:
+        """Group several calls into one transaction: all of them are committed at the end, or none."""
+        with self._lock:
+            if self._conn.in_transaction:
+                with self._savepoint():
+                    yield
+                return
+            try:
+                self._conn.execute("BEGIN IMMEDIATE")
+            except sqlite3.OperationalError as error:
+                raise _store_error(self.path, error) from None
+            try:
+                yield
+                self._conn.commit()
+            except BaseException:
+                self._conn.rollback()
+                raise
+
+    @contextlib.contextmanager
+    def _savepoint(self) -> Iterator[None]:
+        # A failed call inside a caller's transaction undoes only its own writes.
+        self._conn.execute("SAVEPOINT nested")
+        try:
+            yield
+        except BaseException:
+            self._conn.execute("ROLLBACK TO nested")
+            self._conn.execute("RELEASE nested")
+            raise
+        self._conn.execute("RELEASE nested")
+
+    def _all(self, sql: str, params: Iterable[Any] = ()) -> list[sqlite3.Row]:
+        with self._lock:
+            return self._conn.execute(sql, tuple(params)).fetchall()
+
+    def _one(self, sql: str, params: Iterable[Any] = ()) -> sqlite3.Row | None:
+        with self._lock:
+            return self._conn.execute(sql, tuple(params)).fetchone()
+
+    def _write(self, sql: str, params: Iterable[Any] = ()) -> sqlite3.Cursor:
+        """Run one statement; the caller holds a transaction."""
+        return self._conn.execute(sql, tuple(params))
+
+    def _require_run(self, run_id: str) -> None:
+        if self._one("SELECT 1 FROM runs WHERE id = ?", [run_id]) is None:
+            raise StoreError(f"no run {run_id!r} in {self.path}: create it with create_run first")
+
+    # Runs.
+
+    def create_run(self, run_id: str, config: Mapping[str, Any]) -> Run:
+        """Record a new run with its configuration (any JSON-serialisable mapping)."""
+        now = _iso(time.time())
+        config_json = json.dumps(dict(config), sort_keys=True)
+        with self.transaction():
+            if self.get_run(run_id) is not None:
+                raise StoreError(
+                    f"run {run_id!r} already exists in {self.path}: resume it or pick another id"
+                )
+            self._write(
+                "INSERT INTO runs (id, config, status, created_at) VALUES (?, ?, 'created', ?)",
+                [run_id, config_json, now],
+            )
+        return Run(run_id, json.loads(config_json), "created", None, None, now)
+
+    def get_run(self, run_id: str) -> Run | None:
+        """The run with this id, or None."""
+        row = self._one("SELECT * FROM runs WHERE id = ?", [run_id])
+        return None if row is None else _to_run(row)
+
+    def runs(self) -> list[Run]:
+        """Every run in the store, oldest first."""
+        return [_to_run(row) for row in self._all("SELECT * FROM runs ORDER BY created_at, id")]
+
+    def _update_run(self, run_id: str, assignments: str, params: list[Any]) -> None:
+        with self.transaction():
+            if self._write(f"UPDATE runs SET {assignments} WHERE id = ?", [*params, run_id]).rowcount == 0:
+                raise StoreError(f"no run {run_id!r} in {self.path}: create it with create_run first")
+
+    def set_run_status(self, run_id: str, status: RunStatus) -> None:
+        """Move the run to `status`."""
+        if status not in RUN_STATUSES:
+            raise ValueError(f"status must be one of {', '.join(RUN_STATUSES)}, got {status!r}")
+        self._update_run(run_id, "status = ?", [status])
+
+    def heartbeat(self, run_id: str) -> None:
+        """Record that the trainer is alive now."""
+        self._update_run(run_id, "heartbeat = ?", [_iso(time.time())])
+
+    def set_error(self, run_id: str, message: str) -> None:
+        """Mark the run failed with `message`, also logged as an `error` event."""
+        with self.transaction():
+            self._update_run(run_id, "status = 'failed', last_error = ?", [message])
+            self.add_event(run_id, "error", message)
+
+    # Segments.
+
+    def add_segment(self, run_id: str, segment: Segment) -> int:
+        """Store a segment with everything needed to show and re-render it; returns its id."""
+        blobs = [pack_array(a) for a in (segment.obs, segment.act, segment.physics, segment.true_reward)]
+        with self.transaction():
+            self._require_run(run_id)
+            cursor = self._write(
+                "INSERT INTO segments (run_id, episode, start, length, obs, act, physics, true_reward,"
+                " task_state, true_return, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [
+                    run_id,
+                    segment.episode,
+                    segment.start,
+                    segment.length,
+                    *blobs,
+                    pack_task_state(segment.task_state),
+                    segment.true_return,
+                    _iso(time.time()),
+                ],
+            )
+        assert cursor.lastrowid is not None
+        return cursor.lastrowid
+
+    def get_segment(self, segment_id: int) -> Segment:
+        """The stored segment with this id."""
+        row = self._one("SELECT * FROM segments WHERE id = ?", [segment_id])
+        if row is None:
+            raise StoreError(f"no segment {segment_id} in {self.path}")
+        return _to_segment(row)
+
+    # Feedback sessions and queries.
+
+    def add_queries(
+        self, run_id: str, session: int, queries: Iterable[NewQuery | tuple[int, int, float, float, float]]
+    ) -> list[int]:
+        """Put segment pairs to labellers in feedback session `session`; returns the query ids."""
+        rows = [NewQuery(*query) for query in queries]
+        now = _iso(time.time())
+        with self.transaction():
+            self._require_run(run_id)
+            self._open_session(run_id, session, now)
+            try:
+                return [self._insert_query(run_id, session, row, now) for row in rows]
+            except sqlite3.IntegrityError:
+                raise StoreError(
+                    f"add_queries: a segment id of run {run_id!r} is not in {self.path}"
+                ) from None
+
+    def _open_session(self, run_id: str, session: int, now: str) -> None:
+        self._write(
+            "INSERT INTO sessions (run_id, session, opened_at) VALUES (?, ?, ?) ON CONFLICT DO NOTHING",
+            [run_id, session, now],
+        )
+        row = self._one("SELECT closed_at FROM sessions WHERE run_id = ? AND session = ?", [run_id, session])
+        if row is not None and row["closed_at"] is not None:
+            raise StoreError(f"session {session} of run {run_id!r} is closed: ask in a new session number")
+
+    def _insert_query(self, run_id: str, session: int, query: NewQuery, now: str) -> int:
+        cursor = self._write(
+            "INSERT INTO queries (run_id, session, segment0_id, segment1_id, score, mean_pref, disagreement,"
+            " status, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, 'pending', ?)",
+            [run_id, session, *query, now],
+        )
+        assert cursor.lastrowid is not None
+        return cursor.lastrowid
+
+    def close_session(self, run_id: str, session: int) -> None:
+        """End a feedback session: its pending queries are no longer handed out, its labels are final."""
+        now = _iso(time.time())
+        with self.transaction():
+            self._require_run(run_id)
+            self._write(
+                "INSERT INTO sessions (run_id, session, opened_at, closed_at) VALUES (?, ?, ?, ?)"
+                " ON CONFLICT DO UPDATE SET closed_at = coalesce(closed_at, excluded.closed_at)",
+                [run_id, session, now, now],
+            )
+
+    def last_session(self, run_id: str) -> int | None:
+        """The highest session number the run has used, or None before its first."""
+        row = self._one("SELECT max(session) AS last FROM sessions WHERE run_id = ?", [run_id])
+        return None if row is None else row["last"]
+
+    def get_query(self, query_id: int) -> Query:
+        """The query with this id."""
+        row = self._one(f"SELECT {_QUERY_COLUMNS} FROM queries q WHERE q.id = ?", [query_id])
+        if row is None:
+            raise StoreError(f"no query {query_id} in {self.path}")
+        return _to_query(row)
+
+    def pending_count(self, run_id: str, session: int) -> int:
+        """How many of the session's queries still wait for a label (pending or leased)."""
+        row = self._one(
+            "SELECT count(*) FROM queries WHERE run_id = ? AND session = ? AND status != 'answered'",
+            [run_id, session],
+        )
+        assert row is not None
+        return int(row[0])
+
+    # Leases.
+
+    def claim_next(
+        self, run_id: str, holder: str, lease_seconds: float = DEFAULT_LEASE_SECONDS
+    ) -> Query | None:
+        """Lease the next query to `holder`, or return None if none is waiting.
+
+        A holder that already has a live lease in the run gets that query back, renewed (the most
+        recently leased first), so a reloaded tab or an undo shows the same pair again. Otherwise
+        the best pending query of an open session is leased: earliest session, highest score.
+        Expired leases return their queries to the queue first.
+        """
+        now = time.time()
+        with self.transaction():
+            self._expire_leases(now)
+            query_id = self._held_by(run_id, holder)
+            if query_id is None:
+                query_id = self._best_pending(run_id)
+            if query_id is None:
+                return None
+            self._lease(query_id, holder, now, lease_seconds)
+            return self.get_query(query_id)
+
+    def _expire_leases(self, now: float) -> None:
+        expired = "SELECT query_id FROM leases WHERE expires_at <= ?"
+        self._write(f"UPDATE queries SET status = 'pending' WHERE id IN ({expired})", [now])
+        self._write("DELETE FROM leases WHERE expires_at <= ?", [now])
+
+    def _held_by(self, run_id: str, holder: str) -> int | None:
+        # CROSS JOIN makes SQLite start from the holder's few leases, not from the run's queries.
+        row = self._one(
+            "SELECT l.query_id FROM leases l CROSS JOIN queries q ON q.id = l.query_id"
+            " WHERE l.holder = ? AND q.run_id = ? ORDER BY l.leased_at DESC, l.query_id DESC LIMIT 1",
+            [holder, run_id],
+        )
+        return None if row is None else int(row[0])
+
+    def _best_pending(self, run_id: str) -> int | None:
+        row = self._one(
+            "SELECT q.id FROM queries q JOIN sessions s ON s.run_id = q.run_id AND s.session = q.session"
+            " WHERE q.run_id = ? AND q.status = 'pending' AND s.closed_at IS NULL"
+            " ORDER BY q.session, q.score DESC, q.id LIMIT 1",
+            [run_id],
+        )
+        return None if row is None else int(row[0])
+
+    def _lease(self, query_id: int, holder: str, now: float, lease_seconds: float) -> None:
+        # Renewing keeps `leased_at`: a label's `seconds` counts from when the pair was first shown.
+        self._write(
+            "INSERT INTO leases (query_id, holder, leased_at, expires_at) VALUES (?, ?, ?, ?)"
+            " ON CONFLICT (query_id) DO UPDATE SET expires_at = excluded.expires_at",
+            [query_id, holder, now, now + lease_seconds],
+        )
+        self._write("UPDATE queries SET status = 'leased' WHERE id = ?", [query_id])
+
+    def release(self, holder: str) -> int:
+        """Return every query leased to `holder` to the queue (its tab closed); returns how many."""
+        with self.transaction():
+            held = "SELECT query_id FROM leases WHERE holder = ?"
+            self._write(f"UPDATE queries SET status = 'pending' WHERE id IN ({held})", [holder])
+            return self._write("DELETE FROM leases WHERE holder = ?", [holder]).rowcount
+
+    # Labels.
+
+    def submit_label(
+        self,
+        query_id: int,
+        holder: str,
+        choice: Choice,
+        annotator: str,
+        source: Source,
+        seconds: float | None = None,
+    ) -> Label:
+        """Answer a query leased to `holder`; the label is committed when this returns.
+
+        Args:
+            query_id: The query answered.
+            holder: Who holds the lease (a browser tab, a teacher process).
+            choice: `left`, `right`, `equal` or `skip`.
+            annotator: The person's or teacher's name.
+            source: `human` or `scripted`.
+            seconds: Time taken to answer; None measures it from when the query was leased.
+
+        Raises:
+            StoreError: The query is not leased to `holder` (never claimed, expired, someone
+                else's, or already answered).
+        """
+        now = time.time()
+        with self.transaction():
+            leased_at = self._own_lease(query_id, holder, now)
+            label = Label(
+                query_id=query_id,
+                choice=choice,
+                annotator=annotator,
+                source=source,
+                created_at=_iso(now),
+                seconds=now - leased_at if seconds is None else float(seconds),
+            )
+            self._insert_label(label, holder)
+        return label
+
+    def _own_lease(self, query_id: int, holder: str, now: float) -> float:
+        """When `holder`'s live lease on the query began; raises StoreError if it has none."""
+        row = self._one(
+            "SELECT q.status, l.holder, l.leased_at, l.expires_at FROM queries q"
+            " LEFT JOIN leases l ON l.query_id = q.id WHERE q.id = ?",
+            [query_id],
+        )
+        if row is None:
+            raise StoreError(f"no query {query_id} in {self.path}")
+        if row["status"] == "answered":
+            raise StoreError(f"query {query_id} is already answered: claim the next one")
+        if row["holder"] is None:
+            raise StoreError(f"query {query_id} is not leased to {holder!r}: claim it with claim_next first")
+        if row["holder"] != holder:
+            raise StoreError(
+                f"query {query_id} is leased to {row['holder']!r}, not {holder!r}: claim another"
+            )
+        if row["expires_at"] <= now:
+            raise StoreError(f"the lease of {holder!r} on query {query_id} expired: claim a query again")
+        return float(row["leased_at"])
+
+    def _insert_label(self, label: Label, holder: str) -> None:
+        self._write(
+            "INSERT INTO annotators (name, first_seen) VALUES (?, ?) ON CONFLICT DO NOTHING",
+            [label.annotator, label.created_at],
+        )
+        self._write(
+            "INSERT INTO labels (query_id, holder, choice, annotator, source, created_at, seconds)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?)",
+            [
+                label.query_id,
+                holder,
+                label.choice,
+                label.annotator,
+                label.source,
+                label.created_at,
+                label.seconds,
+            ],
+        )
+        self._write("DELETE FROM leases WHERE query_id = ?", [label.query_id])
+        self._write("UPDATE queries SET status = 'answered' WHERE id = ?", [label.query_id])
+
+    def record_label(self, label: Label, holder: str) -> None:
+        """Store a label given elsewhere (an imported dataset) as is: no lease, its own timestamps."""
+        with self.transaction():
+            if self.get_query(label.query_id).status == "answered":
+                raise StoreError(f"query {label.query_id} is already answered")
+            self._insert_label(label, holder)
+
+    def undo_last(self, holder: str, lease_seconds: float = DEFAULT_LEASE_SECONDS) -> Query | None:
+        """Take back `holder`'s most recent label and lease its query back to `holder` to answer again.
+
+        Returns:
+            The query, leased to `holder`, or None if `holder` has no label left to undo.
+
+        Raises:
+            StoreError: That label's feedback session is closed, so the trainer may have used it.
+        """
+        now = time.time()
+        with self.transaction():
+            row = self._one(
+                "SELECT l.id, l.query_id, q.run_id, q.session, s.closed_at FROM labels l"
+                " JOIN queries q ON q.id = l.query_id"
+                " JOIN sessions s ON s.run_id = q.run_id AND s.session = q.session"
+                " WHERE l.holder = ? AND l.undone_at IS NULL ORDER BY l.id DESC LIMIT 1",
+                [holder],
+            )
+            if row is None:
+                return None
+            if row["closed_at"] is not None:
+                raise StoreError(
+                    f"session {row['session']} of run {row['run_id']!r} is closed: its labels are final"
+                )
+            self._write("UPDATE labels SET undone_at = ? WHERE id = ?", [_iso(now), row["id"]])
+            self._lease(row["query_id"], holder, now, lease_seconds)
+            return self.get_query(row["query_id"])
+
+    def labelled_queries(self, run_id: str, session: int | None = None) -> list[LabelledQuery]:
+        """The run's answered queries with their labels, skips included, in the order answered."""
+        rows = self._all(
+            f"SELECT {_QUERY_COLUMNS}, l.choice, l.annotator, l.source, l.seconds,"
+            " l.created_at AS labelled_at FROM labels l JOIN queries q ON q.id = l.query_id"
+            " WHERE q.run_id = ? AND l.undone_at IS NULL AND (? IS NULL OR q.session = ?) ORDER BY l.id",
+            [run_id, session, session],
+        )
+        return [_to_labelled(row) for row in rows]
+
+    def labels_for_session(self, run_id: str, session: int) -> list[Label]:
+        """The labels of one feedback session, skips included."""
+        return [labelled.label for labelled in self.labelled_queries(run_id, session)]
+
+    def answered_pairs(self, run_id: str) -> list[AnsweredPair]:
+        """Every labelled pair of the run that reward training can use (skips left out)."""
+        return [
+            AnsweredPair(lq.query.id, lq.query.segment0_id, lq.query.segment1_id, value)
+            for lq in self.labelled_queries(run_id)
+            if (value := lq.label.value) is not None
+        ]
+
+    def count_labels(self, run_id: str) -> int:
+        """How many queries of the run have a label, skips included (the feedback spent)."""
+        row = self._one(
+            "SELECT count(*) FROM labels l JOIN queries q ON q.id = l.query_id"
+            " WHERE q.run_id = ? AND l.undone_at IS NULL",
+            [run_id],
+        )
+        assert row is not None
+        return int(row[0])
+
+    # Metrics and events.
+
+    def add_metrics(self, run_id: str, step: int, values: Mapping[str, float]) -> None:
+        """Log scalars measured at environment step `step`."""
+        now = _iso(time.time())
+        with self.transaction():
+            self._require_run(run_id)
+            self._conn.executemany(
+                "INSERT INTO metrics (run_id, step, name, value, created_at) VALUES (?, ?, ?, ?, ?)",
+                [(run_id, step, name, float(value), now) for name, value in values.items()],
+            )
+
+    def metrics(self, run_id: str, name: str) -> list[Metric]:
+        """One metric's history, by step."""
+        rows = self._all(
+            "SELECT run_id, step, name, value, created_at FROM metrics WHERE run_id = ? AND name = ?"
+            " ORDER BY step, id",
+            [run_id, name],
+        )
+        return [Metric(**{**dict(row), "value": _real(row["value"])}) for row in rows]
+
+    def add_event(self, run_id: str, kind: str, message: str) -> int:
+        """Log an event (`phase`, `error`, ...); returns its id."""
+        with self.transaction():
+            self._require_run(run_id)
+            cursor = self._write(
+                "INSERT INTO events (run_id, kind, message, created_at) VALUES (?, ?, ?, ?)",
+                [run_id, kind, message, _iso(time.time())],
+            )
+        assert cursor.lastrowid is not None
+        return cursor.lastrowid
+
+    def events(self, run_id: str, kind: str | None = None, after: int = 0) -> list[Event]:
+        """The run's events in order, optionally of one kind and only those with id > `after`."""
+        rows = self._all(
+            "SELECT id, run_id, kind, message, created_at FROM events"
+            " WHERE run_id = ? AND (? IS NULL OR kind = ?) AND id > ? ORDER BY id",
+            [run_id, kind, kind, after],
+        )
+        return [Event(**dict(row)) for row in rows]
