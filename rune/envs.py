@@ -162,6 +162,38 @@ class MetaWorldEnv:
             previous = current
         return np.hstack((current, previous, task_state.target_pos)).astype(np.float32)
 
+    def rewards_of_actions(self, actions: np.ndarray) -> np.ndarray:
+        """MetaWorld's reward for taking each of `actions` (n, act_dim) from the current state, (n,).
+
+        The environment is left exactly as it was: the next real step returns the same observation
+        and reward as without this call. `restore` cannot serve here: FULLPHYSICS leaves out the
+        mocap target and controls a step starts from, so this snapshots `mjSTATE_INTEGRATION`
+        (everything `mj_step` reads) and MetaWorld's per-step attributes (path length, previous
+        frame of the stacked observation), and puts both back after every trial step.
+        """
+        mujoco, sim = self._mujoco, self._env
+        model, data = sim.model, sim.data
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(model, spec), np.float64)
+        mujoco.mj_getState(model, data, physics, spec)
+        attributes = dict(vars(sim))
+        rewards = np.empty(len(actions), np.float64)
+        try:
+            for i, action in enumerate(np.clip(np.asarray(actions, np.float32), -1.0, 1.0)):
+                rewards[i] = float(sim.step(action)[1])
+                mujoco.mj_setState(model, data, physics, spec)
+                vars(sim).clear()
+                vars(sim).update(attributes)
+        finally:
+            # mj_forward refreshes derived quantities (site positions) that readers between steps
+            # see, but also overwrites the solver's warm start: set the state once more after it.
+            mujoco.mj_setState(model, data, physics, spec)
+            mujoco.mj_forward(model, data)
+            mujoco.mj_setState(model, data, physics, spec)
+            vars(sim).clear()
+            vars(sim).update(attributes)
+        return rewards
+
     def close(self) -> None:
         """Release the simulation."""
         self._env.close()
