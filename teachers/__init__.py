@@ -1,0 +1,25 @@
+"""Simulated labellers that answer queries from the ground-truth reward (B-Pref's teacher models)."""
+
+from teachers.scripted import (
+    RECENT_EPISODES,
+    RETURN_METRIC,
+    TEACHERS,
+    Teacher,
+    TeacherModel,
+    make_teacher,
+    myopic_return,
+    run_labeller,
+    threshold_margin,
+)
+
+__all__ = [
+    "RECENT_EPISODES",
+    "RETURN_METRIC",
+    "TEACHERS",
+    "Teacher",
+    "TeacherModel",
+    "make_teacher",
+    "myopic_return",
+    "run_labeller",
+    "threshold_margin",
+]

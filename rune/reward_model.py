@@ -1,0 +1,372 @@
+"""An ensemble of reward networks trained from preferences with the Bradley-Terry model.
+
+Each member maps one step, `(obs, act)`, to a reward in (-1, 1); a segment's predicted return is the
+sum over its steps, and P[segment 1 preferred] = sigmoid(return1 - return0) (softmax over the two
+returns). The members' weights are stacked along a leading member dimension so the whole ensemble
+runs as one batched matrix product per layer; this matters when relabelling a replay buffer of a
+million transitions after every feedback session.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import itertools
+import math
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from rune.types import Segment
+
+PREDICT_CHUNK = 4096
+"""Steps per batched forward pass in `predict`: enough rows to keep the matrix kernels busy, few
+enough that the activations (members x chunk x hidden floats, 12 MiB) stay in cache (see
+bench/bench_relabel.py)."""
+
+
+def _check(name: str, array: np.ndarray, ndim: int, like: np.ndarray | None = None) -> None:
+    ok = isinstance(array, np.ndarray) and array.ndim == ndim and array.dtype == np.float32
+    if not ok or (like is not None and array.shape[: like.ndim] != like.shape):
+        want = f"({', '.join(map(str, like.shape))}, ...)" if like is not None else f"{ndim}-d"
+        raise ValueError(f"{name} must be float32 {want}, got {getattr(array, 'shape', type(array))}")
+
+
+class LabelledPairs(Protocol):
+    """What reward training reads: this module's `PreferenceDataset`, or `rune.dataset`'s."""
+
+    @property
+    def obs0(self) -> np.ndarray: ...
+    @property
+    def act0(self) -> np.ndarray: ...
+    @property
+    def obs1(self) -> np.ndarray: ...
+    @property
+    def act1(self) -> np.ndarray: ...
+    @property
+    def label(self) -> np.ndarray: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class PreferenceDataset:
+    """Labelled segment pairs, skips already left out: what the reward model trains on."""
+
+    obs0: np.ndarray
+    """Observations of the left segments, (N, H, obs_dim) float32."""
+    act0: np.ndarray
+    """Actions of the left segments, (N, H, act_dim) float32."""
+    obs1: np.ndarray
+    """Observations of the right segments, (N, H, obs_dim) float32."""
+    act1: np.ndarray
+    """Actions of the right segments, (N, H, act_dim) float32."""
+    label: np.ndarray
+    """P[segment 1 preferred], (N,) float32: 0 left, 1 right, 0.5 equal."""
+
+    def __post_init__(self) -> None:
+        _check("label", self.label, 1)
+        _check("obs0", self.obs0, 3, like=self.label)
+        _check("act0", self.act0, 3, like=self.obs0[..., 0])
+        _check("obs1", self.obs1, 3, like=self.obs0)
+        _check("act1", self.act1, 3, like=self.act0)
+        if np.any((self.label < 0) | (self.label > 1)):
+            raise ValueError("labels must lie in [0, 1]")
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    @classmethod
+    def from_pairs(
+        cls, segments0: Sequence[Segment], segments1: Sequence[Segment], labels: Sequence[float]
+    ) -> PreferenceDataset:
+        """Stack labelled pairs of segments (labels as in `rune.types.CHOICE_TO_LABEL`, no skips)."""
+        return cls(
+            obs0=np.stack([s.obs for s in segments0]),
+            act0=np.stack([s.act for s in segments0]),
+            obs1=np.stack([s.obs for s in segments1]),
+            act1=np.stack([s.act for s in segments1]),
+            label=np.asarray(labels, np.float32),
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardTrainStats:
+    """What one call of `RewardEnsemble.train` did."""
+
+    loss: tuple[float, ...]
+    """Per member, mean Bradley-Terry cross-entropy over the last epoch's minibatches."""
+    accuracy: tuple[float, ...]
+    """Per member, fraction of the last epoch's decisive labels (not `equal`) predicted on the right
+    side; NaN when every label is `equal`."""
+    epochs: int
+    """Epochs run: the number asked for, or fewer after an early stop."""
+    n_labels: int
+    """Size of the labelled set."""
+
+
+def preference_probability(returns0: torch.Tensor, returns1: torch.Tensor) -> torch.Tensor:
+    """Bradley-Terry P[segment 1 preferred] from the two segments' predicted returns."""
+    return torch.sigmoid(returns1 - returns0)
+
+
+def bradley_terry_loss(returns0: torch.Tensor, returns1: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of the Bradley-Terry preference against soft labels, averaged over the last axis.
+
+    Args:
+        returns0: Predicted returns of the left segments, (..., N).
+        returns1: Predicted returns of the right segments, (..., N).
+        labels: P[segment 1 preferred] per pair, broadcastable to (..., N); 0.5 for `equal`.
+
+    Returns:
+        The mean loss over pairs, shape (...): one value per ensemble member for (M, N) returns.
+    """
+    logits = returns1 - returns0
+    return F.binary_cross_entropy_with_logits(logits, labels.expand_as(logits), reduction="none").mean(-1)
+
+
+def member_permutations(n_members: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """An independent random order of `range(n)` for each member, (n_members, n) int64."""
+    return rng.permuted(np.broadcast_to(np.arange(n), (n_members, n)), axis=1)
+
+
+class EnsembleMLP(nn.Module):
+    """`n_members` MLPs of equal shape, run together: weights are stacked as (members, in, out)."""
+
+    def __init__(
+        self,
+        in_dim: int,
+        n_members: int,
+        hidden: int,
+        n_layers: int,
+        generator: torch.Generator,
+        negative_slope: float = 0.01,
+    ) -> None:
+        super().__init__()
+        dims = [in_dim, *([hidden] * n_layers), 1]
+        self.n_members = n_members
+        self.negative_slope = negative_slope
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in itertools.pairwise(dims):
+            # nn.Linear's default initialisation, drawn from the given generator.
+            bound = 1.0 / math.sqrt(fan_in)
+            w = torch.empty(n_members, fan_in, fan_out).uniform_(-bound, bound, generator=generator)
+            b = torch.empty(n_members, 1, fan_out).uniform_(-bound, bound, generator=generator)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(b))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Rewards in (-1, 1) of B inputs.
+
+        Args:
+            x: (B, in_dim), shared by all members, or (members, B, in_dim), one batch per member.
+
+        Returns:
+            (members, B).
+        """
+        h = x.expand(self.n_members, *x.shape) if x.dim() == 2 else x
+        members, rows, _ = h.shape
+        split = _row_split(members, rows, h.device)
+        h = h.reshape(members * split, rows // split, h.shape[-1])
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.baddbmm(_repeat_members(b, split), h, _repeat_members(w, split))
+            if i < last:
+                # In place is safe under autograd: leaky ReLU's backward only needs its output's sign.
+                h = F.leaky_relu_(h, self.negative_slope)
+        return torch.tanh(h.reshape(members, rows))
+
+
+def _row_split(members: int, rows: int, device: torch.device) -> int:
+    """How many row blocks to cut each member's batch into so the CPU's threads share the work evenly.
+
+    A CPU batched matmul gives each thread whole matrices of the batch: 3 members on 2 threads leave
+    one thread idle a third of the time (measured: 60 instead of 80 GFLOP/s on 2 cores). Cutting
+    each member's rows in `split` blocks makes the batch a multiple of the thread count.
+    """
+    if device.type != "cpu":
+        return 1
+    threads = torch.get_num_threads()
+    split = threads // math.gcd(members, threads)
+    return split if rows % split == 0 else 1
+
+
+def _repeat_members(param: torch.Tensor, split: int) -> torch.Tensor:
+    """A member-stacked parameter repeated for each of its members' row blocks."""
+    return param if split == 1 else param.repeat_interleave(split, dim=0)
+
+
+class RewardEnsemble:
+    """The learned reward: an ensemble of MLPs (obs, act) -> r in (-1, 1), with its optimiser.
+
+    Args:
+        obs_dim: Observation size.
+        act_dim: Action size.
+        n_members: Ensemble size (3 in PEBBLE and RUNE).
+        hidden: Hidden units per layer.
+        n_layers: Hidden layers.
+        lr: Adam learning rate.
+        device: Where the weights live and the maths runs.
+        generator: Draws the initial weights (on the CPU, so a seed gives the same network on any
+            device); None means a generator seeded with 0.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        n_members: int = 3,
+        hidden: int = 256,
+        n_layers: int = 3,
+        lr: float = 3e-4,
+        device: torch.device = torch.device("cpu"),  # noqa: B008 (an immutable default)
+        generator: torch.Generator | None = None,
+    ) -> None:
+        generator = generator if generator is not None else torch.Generator().manual_seed(0)
+        self.obs_dim = obs_dim
+        self.act_dim = act_dim
+        self.n_members = n_members
+        self.device = device
+        self.net = EnsembleMLP(obs_dim + act_dim, n_members, hidden, n_layers, generator).to(device)
+        # One Adam over the stacked weights updates each member exactly as its own Adam would:
+        # Adam is elementwise, and the summed loss gives each member only its own gradient.
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Every member's reward for each step: (..., obs_dim), (..., act_dim) -> (n_members, ...)."""
+        x = torch.cat([obs, act], dim=-1)
+        return self.net(x.reshape(-1, x.shape[-1])).reshape(self.n_members, *x.shape[:-1])
+
+    def _member_returns(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Segment returns, a batch per member: (M, ..., H, obs_dim), (M, ..., H, act_dim) -> (M, ...)."""
+        x = torch.cat([obs, act], dim=-1)
+        return self.net(x.reshape(self.n_members, -1, x.shape[-1])).reshape(x.shape[:-1]).sum(-1)
+
+    @torch.inference_mode()
+    def predict(
+        self, obs: np.ndarray, act: np.ndarray, chunk_size: int = PREDICT_CHUNK
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Ensemble mean and population std (ddof 0) of the reward of each step, as float32.
+
+        Args:
+            obs: (N, obs_dim) observations.
+            act: (N, act_dim) actions.
+            chunk_size: Steps per forward pass.
+
+        Returns:
+            `(mean, std)`, each (N,): RUNE's extrinsic and intrinsic rewards.
+        """
+        n = len(obs)
+        mean, std = np.empty(n, np.float32), np.empty(n, np.float32)
+        for start in range(0, n, chunk_size):
+            stop = min(start + chunk_size, n)
+            rewards = self.forward(self._tensor(obs[start:stop]), self._tensor(act[start:stop]))
+            chunk_std, chunk_mean = torch.std_mean(rewards, dim=0, correction=0)
+            mean[start:stop] = chunk_mean.cpu().numpy()
+            std[start:stop] = chunk_std.cpu().numpy()
+        return mean, std
+
+    @torch.inference_mode()
+    def preference_probs(
+        self,
+        obs0: np.ndarray,
+        act0: np.ndarray,
+        obs1: np.ndarray,
+        act1: np.ndarray,
+        chunk_size: int = PREDICT_CHUNK,
+    ) -> np.ndarray:
+        """Each member's P[segment 1 preferred] for N pairs of (N, H, dim) segments: (n_members, N)."""
+        n, h = obs0.shape[:2]
+        pairs = max(1, chunk_size // (2 * h))
+        probs = np.empty((self.n_members, n), np.float32)
+        for start in range(0, n, pairs):
+            chunk = slice(start, min(start + pairs, n))
+            # Both sides in one forward pass: (pairs, 2, H, dim) -> returns (members, pairs, 2).
+            obs = torch.stack([self._tensor(obs0[chunk]), self._tensor(obs1[chunk])], dim=1)
+            act = torch.stack([self._tensor(act0[chunk]), self._tensor(act1[chunk])], dim=1)
+            returns = self.forward(obs, act).sum(-1)
+            probs[:, chunk] = preference_probability(returns[..., 0], returns[..., 1]).cpu().numpy()
+        return probs
+
+    def train(
+        self,
+        dataset: LabelledPairs,
+        epochs: int,
+        batch_size: int = 128,
+        accuracy_stop: float = 0.97,
+        *,
+        rng: np.random.Generator,
+    ) -> RewardTrainStats:
+        """Fit every member to the labelled set, each member with its own shuffling of it.
+
+        Args:
+            dataset: The labelled pairs (all of them, not only the new session's).
+            epochs: Most passes over the labelled set (10 per feedback session in B-Pref's MetaWorld).
+            batch_size: Pairs per minibatch per member.
+            accuracy_stop: Stop after an epoch whose training accuracy, averaged over members,
+                reaches this (B-Pref's 0.97).
+            rng: Draws each member's order of the labelled set every epoch.
+        """
+        n = len(dataset.label)
+        if n == 0:
+            raise ValueError("cannot train on an empty labelled set")
+        # Pairs as (N, 2, H, dim), so one gather and one forward pass serve both sides.
+        obs = torch.stack([self._tensor(dataset.obs0), self._tensor(dataset.obs1)], dim=1)
+        act = torch.stack([self._tensor(dataset.act0), self._tensor(dataset.act1)], dim=1)
+        labels = self._tensor(dataset.label)
+        loss, accuracy = np.full(self.n_members, np.nan), np.full(self.n_members, np.nan)
+        run = 0
+        while run < epochs:
+            order = torch.from_numpy(member_permutations(self.n_members, n, rng)).to(self.device)
+            loss, accuracy = self._train_epoch(obs, act, labels, order, batch_size)
+            run += 1
+            if np.mean(accuracy) >= accuracy_stop:
+                break
+        return RewardTrainStats(
+            loss=tuple(loss.tolist()), accuracy=tuple(accuracy.tolist()), epochs=run, n_labels=n
+        )
+
+    def _train_epoch(
+        self, obs: torch.Tensor, act: torch.Tensor, labels: torch.Tensor, order: torch.Tensor, batch_size: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One pass over the pairs in each member's `order`, (members, N): per-member loss and accuracy."""
+        n = order.shape[1]
+        loss_sum = torch.zeros(self.n_members, device=self.device)
+        correct = torch.zeros(self.n_members, dtype=torch.int64, device=self.device)
+        decisive = torch.zeros(self.n_members, dtype=torch.int64, device=self.device)
+        for start in range(0, n, batch_size):
+            index = order[:, start : start + batch_size]
+            returns = self._member_returns(obs[index], act[index])
+            returns0, returns1, target = returns[..., 0], returns[..., 1], labels[index]
+            member_loss = bradley_terry_loss(returns0, returns1, target)
+            self.optimizer.zero_grad(set_to_none=True)
+            member_loss.sum().backward()
+            self.optimizer.step()
+            with torch.no_grad():
+                is_decisive = target != 0.5
+                loss_sum += member_loss * index.shape[1]
+                correct += (((returns1 > returns0) == (target > 0.5)) & is_decisive).sum(-1)
+                decisive += is_decisive.sum(-1)
+        with np.errstate(invalid="ignore"):  # 0 / 0 when every label is `equal`: NaN, as documented
+            accuracy = correct.cpu().numpy() / decisive.cpu().numpy()
+        return loss_sum.cpu().numpy().astype(np.float64) / n, accuracy
+
+    # torch's state dicts hold the live tensors, and `Optimizer.load_state_dict` adopts the tensors
+    # it is given: without the copies below, a checkpoint held in memory would change as training
+    # goes on, and two ensembles loaded from one state would step the same Adam moments.
+
+    def state_dict(self) -> dict[str, Any]:
+        """A snapshot of the weights and the optimiser state, for a checkpoint."""
+        return copy.deepcopy({"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()})
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what `state_dict` returned (copying it: the ensemble never shares its state)."""
+        self.net.load_state_dict(state["net"])
+        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        # from_numpy shares memory: no copy when the array is already contiguous float32 on the CPU.
+        return torch.from_numpy(np.ascontiguousarray(array, np.float32)).to(self.device)
