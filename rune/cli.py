@@ -1,5 +1,3 @@
-"""The `rune` command line: train, serve, export, import and render, as tyro subcommands."""
-
 from __future__ import annotations
 
 import dataclasses
@@ -8,6 +6,7 @@ from pathlib import Path
 
 import tyro
 
+from app.config import ServeConfig
 from rune.config import TrainConfig
 
 
@@ -49,13 +48,33 @@ class RenderArgs:
     """Frame height."""
 
 
+@dataclasses.dataclass(frozen=True)
+class FitRewardArgs:
+    """Fit a reward ensemble to an exported dataset (.npz or .jsonl) and save it."""
+
+    path: tyro.conf.Positional[Path]
+    """A dataset written by `rune export`."""
+    out: Path = Path("reward.pt")
+    """Where to write the ensemble's weights (`torch.load`-able, see `load_reward`)."""
+    ensemble_size: int = 3
+    """Members of the ensemble."""
+    epochs: int = 200
+    """Most passes over the training pairs."""
+    accuracy_stop: float = 0.97
+    """Stop once the members' mean training accuracy reaches this."""
+    holdout: float = 0.1
+    """Fraction of pairs kept aside to measure accuracy on pairs the model never saw."""
+    seed: int = 0
+    """Seed of the split, the initial weights and the shuffling."""
+
+
 def _train(config: TrainConfig) -> int:
     from rune.train import train_main
 
     return train_main(config)
 
 
-def _serve(config: object) -> int:
+def _serve(config: ServeConfig) -> int:
     from app.server import serve_main
 
     return serve_main(config)
@@ -73,6 +92,12 @@ def _import(args: ImportArgs) -> int:
     return import_main(args.path, args.run_dir)
 
 
+def _fit_reward(args: FitRewardArgs) -> int:
+    from rune.offline import fit_reward_main
+
+    return fit_reward_main(args)
+
+
 def _render(args: RenderArgs) -> int:
     from rune.render import render_main
 
@@ -82,14 +107,13 @@ def _render(args: RenderArgs) -> int:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the `rune` console script."""
-    from app.config import ServeConfig
-
     commands = {
         "train": TrainConfig,
         "serve": ServeConfig,
         "export": ExportArgs,
         "import": ImportArgs,
         "render": RenderArgs,
+        "fit-reward": FitRewardArgs,
     }
     args = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="rune")  # type: ignore[arg-type]
     handlers = {
@@ -98,5 +122,6 @@ def main(argv: list[str] | None = None) -> None:
         ExportArgs: _export,
         ImportArgs: _import,
         RenderArgs: _render,
+        FitRewardArgs: _fit_reward,
     }
     sys.exit(handlers[type(args)](args))  # type: ignore[operator]

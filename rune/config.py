@@ -20,6 +20,8 @@ class TrainConfig:
     """MetaWorld v3 task name."""
     method: Method = "rune"
     """Exploration bonus added to the learned reward."""
+    algo: Literal["sac", "ppo"] = "sac"
+    """RL algorithm: `sac` (PEBBLE) or `ppo` (PrefPPO)."""
     teacher: str = "oracle"
     """Who labels: a scripted teacher (oracle, noisy, myopic, mistake, skip, equal: B-Pref's
     models) or `human` (people in the browser, `rune serve` only)."""
@@ -77,6 +79,8 @@ class TrainConfig:
     """Environment steps between evaluations."""
     eval_episodes: int = 10
     """Deterministic episodes per evaluation."""
+    epic_samples: int = 2000
+    """Random-policy transitions on which the EPIC distance to the true reward is measured; 0: off."""
     checkpoint_every: int = 10_000
     """Environment steps between checkpoints (also written at every feedback session)."""
     max_episode_steps: int = 500
@@ -95,3 +99,39 @@ class TrainConfig:
     def resolved_run_dir(self) -> Path:
         """The run directory, defaulted from task, method and seed."""
         return self.run_dir or Path("runs") / f"{self.task}-{self.method}-s{self.seed}"
+
+
+class ConfigError(ValueError):
+    """A run configuration that cannot work; the message names the option and a fix."""
+
+
+def validate(config: TrainConfig) -> None:
+    """Reject option values that would fail later or silently do nothing."""
+    positive = {
+        "steps": config.steps, "session-interval": config.session_interval,
+        "session-size": config.session_size, "segment-length": config.segment_length,
+        "ensemble-size": config.ensemble_size, "candidate-factor": config.candidate_factor,
+        "eval-every": config.eval_every, "checkpoint-every": config.checkpoint_every,
+        "candidate-episodes": config.candidate_episodes, "knn-k": config.knn_k,
+    }  # fmt: skip
+    for name, value in positive.items():
+        if value <= 0:
+            raise ConfigError(f"--{name} must be positive, got {value}")
+    if config.feedback < 0 or config.seed_steps < 0 or config.unsup_steps < 0 or config.eval_episodes < 0:
+        raise ConfigError("--feedback, --seed-steps, --unsup-steps and --eval-episodes must not be negative")
+    if config.seed_steps < config.sac.batch_size:
+        raise ConfigError(f"--seed-steps must be at least the SAC batch size ({config.sac.batch_size})")
+    if config.segment_length > config.max_episode_steps:
+        raise ConfigError(
+            f"--segment-length {config.segment_length} exceeds the episode length {config.max_episode_steps}"
+        )
+    if not 0 <= config.rho < 1 or config.beta0 < 0:
+        raise ConfigError("--rho must lie in [0, 1) and --beta0 must not be negative")
+    from rune.selectors import SELECTORS
+    from teachers import TEACHERS
+
+    if config.selector not in SELECTORS:
+        raise ConfigError(f"unknown --selector {config.selector!r}: choose one of {', '.join(SELECTORS)}")
+    if config.teacher != "human" and config.teacher not in TEACHERS:
+        names = ", ".join([*TEACHERS, "human"])
+        raise ConfigError(f"unknown --teacher {config.teacher!r}: choose one of {names}")

@@ -1,0 +1,136 @@
+"""SAC speed at the paper's MetaWorld size, side by side with Stable-Baselines3 in one run.
+
+    .venv/bin/python bench/bench_sac.py [--updates 200] [--loop-steps 1000]
+
+Rows: the arithmetic floor (FLOPs of one update at the measured large-matmul rate), one update of
+ours and of SB3 on a fixed replay buffer, and env steps per second of a training loop with one
+update per step on door-open-v3 (ours: `Collector` + `SAC`; SB3: `SAC.learn` on the same env).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from rune.buffer import BufferSpec, ReplayBuffer
+from rune.collect import Collector
+from rune.envs import MetaWorldEnv
+from rune.sac import SAC, SACConfig
+
+OBS, ACT, BATCH, HIDDEN = 39, 4, 512, 256
+
+
+def matmul_gflops() -> float:
+    """Measured float32 GFLOP/s of a large matmul: the machine's practical ceiling."""
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    for _ in range(3):
+        a @ b
+    n, start = 20, time.perf_counter()
+    for _ in range(n):
+        a @ b
+    return 2 * 2048**3 * n / (time.perf_counter() - start) / 1e9
+
+
+def update_gflop() -> float:
+    """FLOPs of one SAC update: target (actor + 2 critics forward), critic fwd+bwd, actor fwd+bwd."""
+
+    def mlp(inp: int, out: int) -> float:
+        return 2 * BATCH * (inp * HIDDEN + 2 * HIDDEN * HIDDEN + HIDDEN * out)
+
+    actor, critic = mlp(OBS, 2 * ACT), mlp(OBS + ACT, 1)
+    target = actor + 2 * critic
+    critic_step = 3 * 2 * critic  # forward + backward (inputs and weights)
+    actor_step = 3 * actor + 2 * critic + 2 * critic  # critic forward, input-only backward
+    return (target + critic_step + actor_step) / 1e9
+
+
+def filled_buffer(n: int) -> ReplayBuffer:
+    rng = np.random.default_rng(0)
+    buffer = ReplayBuffer(BufferSpec(n, OBS, ACT, 21))
+    for t in range(n):
+        obs = rng.normal(size=OBS).astype(np.float32)
+        buffer.add(obs, rng.uniform(-1, 1, ACT), obs, rng.normal(), False, False, np.zeros(21), 0, t)
+    return buffer
+
+
+def ours_update_ms(updates: int) -> float:
+    agent = SAC(OBS, ACT, SACConfig(), torch.device("cpu"), seed=0)
+    buffer, rng = filled_buffer(10_000), np.random.default_rng(0)
+    for _ in range(10):
+        agent.update(buffer.sample(BATCH, rng, agent.device), beta=0.05)
+    start = time.perf_counter()
+    for _ in range(updates):
+        agent.update(buffer.sample(BATCH, rng, agent.device), beta=0.05)
+    return (time.perf_counter() - start) / updates * 1e3
+
+
+def sb3_model(env: object) -> object:
+    from stable_baselines3 import SAC as SB3SAC
+
+    return SB3SAC(
+        "MlpPolicy", env, batch_size=BATCH, learning_rate=3e-4, tau=0.005, gamma=0.99,
+        ent_coef="auto_0.1", target_update_interval=2, learning_starts=0, train_freq=1, gradient_steps=1,
+        policy_kwargs={"net_arch": [HIDDEN] * 3}, device="cpu", seed=0, verbose=0,
+    )  # fmt: skip
+
+
+def sb3_update_ms(updates: int) -> float:
+    import gymnasium as gym
+
+    env = gym.make("Meta-World/MT1", env_name="door-open-v3", seed=0)
+    model = sb3_model(env)
+    model.learn(total_timesteps=BATCH + 10)  # type: ignore[attr-defined]
+    start = time.perf_counter()
+    model.train(gradient_steps=updates, batch_size=BATCH)  # type: ignore[attr-defined]
+    return (time.perf_counter() - start) / updates * 1e3
+
+
+def ours_loop_steps_per_s(steps: int) -> float:
+    env = MetaWorldEnv("door-open-v3", seed=0)
+    buffer = ReplayBuffer(BufferSpec(steps + BATCH, env.obs_dim, env.act_dim, env.physics_dim))
+    agent = SAC(env.obs_dim, env.act_dim, SACConfig(), torch.device("cpu"), seed=0)
+    collector, rng = Collector(env, buffer, episode=0), np.random.default_rng(0)
+    for _ in range(BATCH):
+        collector.step(collector.act(None, rng))
+    start = time.perf_counter()
+    for _ in range(steps):
+        collector.step(collector.act(agent, rng))
+        agent.update(buffer.sample(BATCH, rng, agent.device))
+    return steps / (time.perf_counter() - start)
+
+
+def sb3_loop_steps_per_s(steps: int) -> float:
+    import gymnasium as gym
+
+    env = gym.make("Meta-World/MT1", env_name="door-open-v3", seed=0)
+    model = sb3_model(env)
+    model.learn(total_timesteps=BATCH)  # type: ignore[attr-defined]
+    start = time.perf_counter()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False)  # type: ignore[attr-defined]
+    return steps / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--updates", type=int, default=200)
+    parser.add_argument("--loop-steps", type=int, default=1000)
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    gflops = matmul_gflops()
+    floor_ms = update_gflop() / gflops * 1e3
+    ours, sb3 = ours_update_ms(args.updates), sb3_update_ms(args.updates)
+    loop_ours, loop_sb3 = ours_loop_steps_per_s(args.loop_steps), sb3_loop_steps_per_s(args.loop_steps)
+    print(f"large matmul: {gflops:.0f} GFLOP/s; one update: {update_gflop():.2f} GFLOP")
+    print("| measure | ours | SB3 | ratio |")
+    print("| --- | --- | --- | --- |")
+    print(f"| arithmetic floor, ms/update | {floor_ms:.1f} | | |")
+    update_row = f"{ours:.1f} ({ours / floor_ms:.2f}x floor) | {sb3:.1f} | {sb3 / ours:.1f}x faster"
+    print(f"| SAC update, ms | {update_row} |")
+    print(f"| training loop, env steps/s | {loop_ours:.1f} | {loop_sb3:.1f} | {loop_ours / loop_sb3:.1f}x |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,98 @@
+"""Acting in the environment: collection into the replay buffer, and deterministic evaluation."""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+
+import numpy as np
+import torch
+
+from rune.buffer import ReplayBuffer
+from rune.envs import MetaWorldEnv
+from rune.sac import SAC
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeStats:
+    """How a finished episode went, by the ground truth."""
+
+    episode: int
+    """Global episode id."""
+    true_return: float
+    """Sum of the environment's rewards."""
+    success: bool
+    """Whether `info["success"]` was ever set."""
+    length: int
+    """Steps taken."""
+
+
+class Collector:
+    """Steps one environment with the agent (or at random) and stores every transition."""
+
+    def __init__(self, env: MetaWorldEnv, buffer: ReplayBuffer, episode: int) -> None:
+        self.env = env
+        self.buffer = buffer
+        self.episode = episode
+        self.recent_returns: collections.deque[float] = collections.deque(maxlen=10)
+        self._start_episode()
+
+    def _start_episode(self) -> None:
+        self.obs = self.env.reset()
+        assert self.env.task_state is not None
+        self.buffer.add_task_state(self.episode, self.env.task_state)
+        self.step_in_episode = 0
+        self.episode_return = 0.0
+        self.episode_success = False
+
+    def act(self, agent: SAC | None, rng: np.random.Generator) -> np.ndarray:
+        """The next action: uniform when `agent` is None, else a sample from the policy."""
+        if agent is None:
+            return rng.uniform(-1.0, 1.0, self.env.act_dim).astype(np.float32)
+        obs = torch.from_numpy(self.obs).to(agent.device)
+        return agent.act(obs).cpu().numpy()
+
+    def step(self, action: np.ndarray) -> EpisodeStats | None:
+        """Take `action`, store the transition, and return the episode's stats if it ended."""
+        physics = self.env.physics_state()
+        result = self.env.step(action)
+        self.buffer.add(
+            self.obs, action, result.obs, result.reward, result.terminated, result.truncated,
+            physics, self.episode, self.step_in_episode,
+        )  # fmt: skip
+        self.episode_return += result.reward
+        self.episode_success |= result.success
+        self.step_in_episode += 1
+        self.obs = result.obs
+        if not (result.terminated or result.truncated):
+            return None
+        stats = EpisodeStats(self.episode, self.episode_return, self.episode_success, self.step_in_episode)
+        self.recent_returns.append(self.episode_return)
+        self.episode += 1
+        self._start_episode()
+        return stats
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalStats:
+    """Deterministic-policy performance by the ground truth."""
+
+    success_rate: float
+    """Fraction of episodes in which the task was ever solved."""
+    mean_return: float
+    """Mean true return per episode."""
+
+
+def evaluate(agent: SAC, env: MetaWorldEnv, episodes: int) -> EvalStats:
+    """Run `episodes` deterministic episodes and report success rate and mean true return."""
+    successes, returns = [], []
+    for _ in range(episodes):
+        obs, total, success, done = env.reset(), 0.0, False, False
+        while not done:
+            action = agent.act(torch.from_numpy(obs).to(agent.device), deterministic=True)
+            result = env.step(action.cpu().numpy())
+            obs, total, success = result.obs, total + result.reward, success or result.success
+            done = result.terminated or result.truncated
+        successes.append(success)
+        returns.append(total)
+    return EvalStats(float(np.mean(successes)), float(np.mean(returns)))

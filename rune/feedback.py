@@ -1,0 +1,121 @@
+"""The preference side of the loop: ask queries through the store, wait for labels, learn, relabel.
+
+Queries and labels always travel through the preference store, so a headless run with a scripted
+teacher exercises the same path as people labelling in the browser.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from rune.buffer import ReplayBuffer
+from rune.config import TrainConfig
+from rune.reward_model import PreferenceDataset, RewardEnsemble, RewardTrainStats
+from rune.selectors import make_selector, sample_candidates, selector_for_session
+from rune.store import Store
+from rune.types import Segment
+
+WAIT_POLL_SECONDS = 0.2
+"""How often a session waiting for people checks the store for new labels."""
+
+
+class FeedbackLoop:
+    """One run's reward learning: query selection, the wait for labels, ensemble training, relabel."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        store: Store,
+        run_id: str,
+        ensemble: RewardEnsemble,
+        rng: np.random.Generator,
+        labeller: Callable[[], object] | None,
+    ) -> None:
+        self.config, self.store, self.run_id = config, store, run_id
+        self.ensemble, self.rng, self.labeller = ensemble, rng, labeller
+        self._segments: dict[int, Segment] = {}
+
+    def labels_used(self) -> int:
+        """Labels that count against the budget: every answer but a skip."""
+        return len(self.store.answered_pairs(self.run_id))
+
+    def budget_left(self) -> int:
+        """Labels the run may still ask for."""
+        return max(0, self.config.feedback - self.labels_used())
+
+    def ask(self, buffer: ReplayBuffer, session: int, first: bool) -> list[int]:
+        """Select this session's pairs from recent episodes and put them to labellers."""
+        c = self.config
+        n = min(c.session_size, self.budget_left())
+        starts = buffer.segment_starts(c.segment_length, c.candidate_episodes)
+        if n == 0 or len(starts) < 2:
+            return []
+        candidates = sample_candidates(
+            buffer.obs, buffer.act, starts, c.segment_length, n * c.candidate_factor, self.rng
+        )
+        selector = make_selector(selector_for_session(c.selector, 0 if first else session))
+        chosen = selector.select(candidates, n, self.ensemble, self.rng)
+        rows = []
+        for i, score, mean_pref, disagreement in zip(
+            chosen.indices, chosen.scores, chosen.mean_pref, chosen.disagreement, strict=True
+        ):
+            ids = [
+                self.store.add_segment(self.run_id, buffer.segment(int(start), c.segment_length))
+                for start in (candidates.starts0[i], candidates.starts1[i])
+            ]
+            rows.append((ids[0], ids[1], float(score), float(mean_pref), float(disagreement)))
+        return self.store.add_queries(self.run_id, session, rows)
+
+    def wait(self, session: int, heartbeat: Callable[[], None]) -> None:
+        """Return once every query of `session` is answered (or the label timeout passes)."""
+        timeout = self.config.label_timeout
+        deadline = time.monotonic() + timeout if timeout > 0 else float("inf")
+        while self.store.pending_count(self.run_id, session) > 0 and time.monotonic() < deadline:
+            if self.labeller is not None:
+                self.labeller()
+                continue
+            heartbeat()
+            time.sleep(WAIT_POLL_SECONDS)
+
+    def dataset(self) -> PreferenceDataset | None:
+        """Every non-skip label of the run so far, as a training set (None before the first)."""
+        pairs = self.store.answered_pairs(self.run_id)
+        if not pairs:
+            return None
+        left = [self._segment(p.segment0_id) for p in pairs]
+        right = [self._segment(p.segment1_id) for p in pairs]
+        return PreferenceDataset.from_pairs(left, right, [p.label for p in pairs])
+
+    def _segment(self, segment_id: int) -> Segment:
+        if segment_id not in self._segments:
+            self._segments[segment_id] = self.store.get_segment(segment_id)
+        return self._segments[segment_id]
+
+    def train_reward(self) -> RewardTrainStats | None:
+        """Fit the ensemble on all labels so far (None when there are none yet)."""
+        data = self.dataset()
+        if data is None:
+            return None
+        c = self.config
+        return self.ensemble.train(
+            data, c.reward_epochs, c.reward_batch_size, c.reward_accuracy_stop, rng=self.rng
+        )
+
+    def relabel(self, buffer: ReplayBuffer) -> None:
+        """Every stored transition gets r_ext = ensemble mean and r_int = ensemble std."""
+        buffer.relabel(self.ensemble.predict)
+
+
+def reward_metrics(stats: RewardTrainStats) -> dict[str, float]:
+    """Per-member and mean accuracy and loss of a reward training, for the metrics log."""
+    metrics = {
+        "reward/accuracy": float(np.nanmean(stats.accuracy)),
+        "reward/loss": float(np.mean(stats.loss)),
+        "reward/epochs": float(stats.epochs),
+        "reward/labels": float(stats.n_labels),
+    }
+    metrics.update({f"reward/accuracy_{i}": float(a) for i, a in enumerate(stats.accuracy)})
+    return metrics

@@ -1,0 +1,392 @@
+"""The PEBBLE/RUNE training loop (Algorithm 1 of the paper) as a short sequence of named phases.
+
+Phases, in order: random seed steps; unsupervised pre-training on a k-NN state-entropy reward;
+then, every `session_interval` steps while the label budget lasts, a feedback session (ask
+queries through the store, wait for labels, train the reward ensemble, relabel the buffer); SAC
+updates on `r_ext + beta_t * r_int` throughout. Everything needed to resume lives in the run
+directory.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Literal, Protocol
+
+import numpy as np
+import torch
+
+from rune.buffer import BufferSpec, ReplayBuffer
+from rune.collect import Collector, EvalStats, evaluate
+from rune.config import ConfigError, TrainConfig, validate
+from rune.envs import MetaWorldEnv, UnknownTaskError, check_task
+from rune.epic import coverage_from_random_policy, epic_distance_to_true
+from rune.feedback import FeedbackLoop, reward_metrics
+from rune.intrinsic import ExponentialDecay, IntrinsicReward, StateEntropyReward, make_intrinsic
+from rune.reward_model import RewardEnsemble
+from rune.sac import SAC
+from rune.store import Store, StoreError
+
+Phase = Literal[
+    "collecting", "pre-training", "waiting for labels", "training the reward model", "relabelling",
+    "learning", "paused", "done",
+]  # fmt: skip
+"""What the trainer is doing, as shown to people."""
+
+Labeller = Callable[[], object]
+"""Answers whatever queries are pending when called (a scripted teacher in headless runs)."""
+
+CHECKPOINT = "checkpoint.pt"
+BUFFER = "buffer.npz"
+METRICS_CSV = "metrics.csv"
+
+
+@dataclasses.dataclass
+class Progress:
+    """The loop's counters; saved in every checkpoint."""
+
+    env_step: int = 0
+    """Environment steps taken."""
+    episode: int = 0
+    """Episodes started."""
+    session: int = 0
+    """Next feedback session number."""
+    awaiting: int | None = None
+    """A session whose queries are asked but not yet all answered and learned from."""
+    next_session_step: int = 0
+    """Environment step of the next feedback session."""
+    next_eval_step: int = 0
+    """Environment step of the next evaluation."""
+    last_success: float = 0.0
+    """Latest evaluation's success rate."""
+    sessions_trained: int = 0
+    """Feedback sessions whose labels the reward model has learned from."""
+
+
+class MetricsLog:
+    """Scalars into the store (for the app) and into `metrics.csv` (for everyone else)."""
+
+    def __init__(self, store: Store, run_id: str, path: Path) -> None:
+        self.store, self.run_id, self.path = store, run_id, path
+        if not path.exists():
+            path.write_text("step,name,value\n")
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        """Record `values` at environment step `step`."""
+        self.store.add_metrics(self.run_id, step, values)
+        with self.path.open("a", newline="") as f:
+            csv.writer(f).writerows([step, name, value] for name, value in values.items())
+
+
+class Trainer:
+    """Runs one PEBBLE/RUNE run to its step budget; one method per phase of Algorithm 1."""
+
+    def __init__(self, config: TrainConfig, store: Store, run_id: str, labeller: Labeller | None) -> None:
+        self.config, self.store, self.run_id = config, store, run_id
+        self.run_dir = config.resolved_run_dir()
+        self.device = torch.device(config.device)
+        self.rng = np.random.default_rng(config.seed)
+        limit = config.max_episode_steps
+        self.env = MetaWorldEnv(config.task, seed=config.seed, max_episode_steps=limit)
+        self.eval_env = MetaWorldEnv(config.task, seed=config.seed + 10_000, max_episode_steps=limit)
+        obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
+        spec = BufferSpec(config.steps, obs_dim, act_dim, self.env.physics_dim)
+        self.buffer = ReplayBuffer(spec)
+        self.agent = SAC(obs_dim, act_dim, config.sac, self.device, seed=config.seed)
+        self.ensemble = RewardEnsemble(
+            obs_dim, act_dim, n_members=config.ensemble_size, device=self.device,
+            generator=torch.Generator().manual_seed(config.seed + 2),
+        )  # fmt: skip
+        self.intrinsic = _intrinsic_for(config, obs_dim, act_dim, self.device)
+        self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
+        self.beta = ExponentialDecay(config.beta0, config.rho)
+        self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
+        self.metrics = MetricsLog(store, run_id, self.run_dir / METRICS_CSV)
+        self.progress = Progress(
+            next_session_step=config.seed_steps + config.unsup_steps, next_eval_step=config.eval_every
+        )
+        self.coverage = None
+        if config.epic_samples > 0:
+            epic_rng = np.random.default_rng(config.seed + 5)
+            self.coverage = coverage_from_random_policy(self.eval_env, config.epic_samples, epic_rng)
+        self.phase: Phase | None = None
+        self.collector: Collector | None = None
+
+    # Bookkeeping.
+
+    def set_phase(self, phase: Phase) -> None:
+        """Record a phase change (the app shows it)."""
+        if phase != self.phase:
+            self.phase = phase
+            self.store.add_event(self.run_id, "phase", phase)
+
+    def save_checkpoint(self) -> None:
+        """Write agent, ensemble, counters, RNG and buffer, each atomically."""
+        self.buffer.save(self.run_dir / BUFFER)
+        state = {
+            "progress": dataclasses.asdict(self.progress),
+            "agent": self.agent.state_dict(),
+            "ensemble": self.ensemble.state_dict(),
+            "intrinsic": self.intrinsic.state_dict(),
+            "state_entropy": self.state_entropy.stats.state_dict(),
+            "rng": self.rng.bit_generator.state,
+        }
+        tmp = self.run_dir / (CHECKPOINT + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(self.run_dir / CHECKPOINT)
+
+    def load_checkpoint(self) -> None:
+        """Continue from the run directory's last checkpoint."""
+        state = torch.load(self.run_dir / CHECKPOINT, map_location=self.device, weights_only=False)
+        self.buffer.load(self.run_dir / BUFFER)
+        self.progress = Progress(**state["progress"])
+        self.agent.load_state_dict(state["agent"])
+        self.ensemble.load_state_dict(state["ensemble"])
+        self.intrinsic.load_state_dict(state["intrinsic"])
+        self.state_entropy.stats.load_state_dict(state["state_entropy"])
+        self.rng.bit_generator.state = state["rng"]
+        # Queries asked after the checkpoint are in the store: wait for them, never ask again.
+        last = self.store.last_session(self.run_id)
+        if last is not None and last >= self.progress.session:
+            self.progress.awaiting, self.progress.session = last, last + 1
+        # A new episode starts on resume: the interrupted one is cut off where the buffer ends.
+        self.progress.episode += 1
+
+    # Phases.
+
+    def run(self, progress_bar: bool) -> None:
+        """Train until the step budget is spent."""
+        from tqdm import tqdm
+
+        p, c = self.progress, self.config
+        self.collector = Collector(self.env, self.buffer, p.episode)
+        bar = tqdm(
+            total=c.steps, initial=p.env_step, disable=not progress_bar, unit="step", dynamic_ncols=True
+        )
+        if p.awaiting is not None:
+            self.finish_session(p.awaiting)
+        while p.env_step < c.steps:
+            self.wait_while_paused()
+            if p.env_step >= p.next_session_step and self.feedback.budget_left() > 0:
+                self.feedback_session()
+            self.collect_and_update()
+            if p.env_step >= p.next_eval_step:
+                self.evaluate()
+            if p.env_step % c.checkpoint_every == 0:
+                self.save_checkpoint()
+            bar.update(1)
+            bar.set_postfix(
+                phase=self.phase, success=f"{p.last_success:.2f}",
+                labels=f"{self.feedback.labels_used()}/{c.feedback}", refresh=False,
+            )  # fmt: skip
+        bar.close()
+        self.evaluate()
+        self.save_checkpoint()
+        self.set_phase("done")
+
+    def collect_and_update(self) -> None:
+        """One environment step, then one gradient step of the phase's kind."""
+        p, c = self.progress, self.config
+        assert self.collector is not None
+        random_phase = p.env_step < c.seed_steps
+        action = self.collector.act(None if random_phase else self.agent, self.rng)
+        finished = self.collector.step(action)
+        p.env_step += 1
+        p.episode = self.collector.episode
+        if finished is not None:
+            self.metrics.log(
+                p.env_step, {"train/return": finished.true_return, "train/success": float(finished.success)}
+            )
+        if random_phase:
+            self.set_phase("collecting")
+        elif self.progress.sessions_trained == 0:
+            self.set_phase("pre-training")
+            self.pretrain_step()
+        else:
+            self.set_phase("learning")
+            self.policy_step()
+
+    def pretrain_step(self) -> None:
+        """SAC on the normalised k-NN state-entropy reward (PEBBLE's unsupervised phase)."""
+        batch = self.buffer.sample(self.config.sac.batch_size, self.rng, self.device)
+        reference = torch.from_numpy(self.buffer.obs[: self.buffer.size]).to(self.device)
+        reward = self.state_entropy(batch.obs, reference)
+        self.agent.update(dataclasses.replace(batch, ext_reward=reward, int_reward=torch.zeros_like(reward)))
+
+    def policy_step(self) -> None:
+        """SAC on the learned reward plus the method's intrinsic bonus."""
+        batch = self.buffer.sample(self.config.sac.batch_size, self.rng, self.device)
+        self.intrinsic.observe(batch)
+        batch = dataclasses.replace(batch, int_reward=self.intrinsic.bonus(batch))
+        self.agent.update(batch, beta=self.beta(self.progress.env_step))
+
+    def feedback_session(self) -> None:
+        """Ask a session's queries and learn from their answers."""
+        p = self.progress
+        session = p.session
+        self.feedback.ask(self.buffer, session, first=p.sessions_trained == 0)
+        p.awaiting, p.session = session, session + 1
+        p.next_session_step = p.env_step + self.config.session_interval
+        self.save_checkpoint()
+        self.finish_session(session)
+
+    def finish_session(self, session: int) -> None:
+        """Wait for a session's labels, train the ensemble on all labels so far, relabel the buffer."""
+        first = self.progress.sessions_trained == 0
+        self.set_phase("waiting for labels")
+        self.feedback.wait(session, heartbeat=lambda: self.store.heartbeat(self.run_id))
+        self.set_phase("training the reward model")
+        stats = self.feedback.train_reward()
+        self.store.close_session(self.run_id, session)
+        if stats is None:  # every answer was a skip: nothing to learn from yet
+            self.progress.awaiting = None
+            return
+        self.set_phase("relabelling")
+        self.feedback.relabel(self.buffer)
+        if first:
+            self.agent.reset_critic()  # PEBBLE: the pre-trained critic valued the entropy reward
+        self.metrics.log(self.progress.env_step, reward_metrics(stats))
+        self.progress.awaiting = None
+        self.progress.sessions_trained += 1
+        self.save_checkpoint()
+
+    def evaluate(self) -> None:
+        """Deterministic episodes; success rate and true return into the metrics."""
+        stats: EvalStats = evaluate(self.agent, self.eval_env, self.config.eval_episodes)
+        p = self.progress
+        p.last_success, p.next_eval_step = stats.success_rate, p.env_step + self.config.eval_every
+        values = {
+            "eval/success_rate": stats.success_rate,
+            "eval/return": stats.mean_return,
+            "labels": float(self.feedback.labels_used()),
+            "beta": self.beta(p.env_step),
+        }
+        if self.coverage is not None and p.sessions_trained > 0:
+            values["reward/epic"] = epic_distance_to_true(
+                lambda o, a: self.ensemble.predict(o, a)[0], self.coverage
+            )
+        self.metrics.log(p.env_step, values)
+        self.store.heartbeat(self.run_id)
+
+    def wait_while_paused(self) -> None:
+        """Hold while the run is paused from the app; check now and then, not every step."""
+        if self.progress.env_step % 50:
+            return
+        self.store.heartbeat(self.run_id)
+        previous = self.phase
+        while (run := self.store.get_run(self.run_id)) is not None and run.status == "paused":
+            self.set_phase("paused")
+            time.sleep(0.5)
+        if previous is not None and self.phase == "paused":
+            self.set_phase(previous)
+
+
+class RunTrainer(Protocol):
+    """What `run_training` needs of a trainer, whichever algorithm it runs."""
+
+    def load_checkpoint(self) -> None: ...
+
+    def run(self, progress_bar: bool) -> None: ...
+
+
+TrainerFactory = Callable[[TrainConfig, Store, str, Callable[[], None] | None], RunTrainer]
+"""`(config, store, run_id, labeller) -> trainer`, as `Trainer` is called."""
+
+
+def _ppo_trainer(config: TrainConfig, store: Store, run_id: str, labeller: Labeller | None) -> RunTrainer:
+    from rune.train_ppo import PPOTrainer  # it imports this module, so only when asked for
+
+    return PPOTrainer(config, store, run_id, labeller)
+
+
+TRAINERS: dict[str, TrainerFactory] = {"sac": Trainer, "ppo": _ppo_trainer}
+"""The trainer of each `--algo`: PEBBLE's SAC loop, or PrefPPO's rollouts."""
+
+
+def _intrinsic_for(config: TrainConfig, obs_dim: int, act_dim: int, device: torch.device) -> IntrinsicReward:
+    """The method's exploration bonus (`pebble` has none)."""
+    name = {"pebble": "none"}.get(config.method, config.method)
+    options = {"k": config.knn_k} if name == "statent" else {}
+    generator = torch.Generator().manual_seed(config.seed + 3)
+    return make_intrinsic(name, obs_dim, act_dim, device, generator, **options)
+
+
+def _open_run(config: TrainConfig, store: Store) -> str:
+    """Create the run in its store, or check that a resumed one matches; return its id."""
+    run_id = config.resolved_run_dir().name
+    run = store.get_run(run_id)
+    if config.resume:
+        if run is None or not (config.resolved_run_dir() / CHECKPOINT).exists():
+            raise StoreError(f"nothing to resume in {config.resolved_run_dir()}: start it without --resume")
+        store.set_run_status(run_id, "running")
+        return run_id
+    if run is not None:
+        raise StoreError(
+            f"{config.resolved_run_dir()} already holds run {run_id!r}: pass --resume, or another --run-dir"
+        )
+    store.create_run(run_id, json.loads(json.dumps(dataclasses.asdict(config), default=str)))
+    store.set_run_status(run_id, "running")
+    return run_id
+
+
+def _scripted_labeller(config: TrainConfig, store: Store, run_id: str) -> Labeller | None:
+    """A labeller that answers every pending query of the run with the configured teacher."""
+    if config.teacher == "human":
+        return None
+    from teachers import make_teacher, run_labeller
+
+    overrides = {
+        "beta": config.teacher_beta, "gamma": config.teacher_gamma, "eps": config.teacher_eps,
+        "skip": config.teacher_skip, "equal": config.teacher_equal,
+    }  # fmt: skip
+    teacher = make_teacher(
+        config.teacher,
+        rng=np.random.default_rng(config.seed + 4),
+        episode_length=config.max_episode_steps,
+        **{k: v for k, v in overrides.items() if v is not None},
+    )
+    return lambda: run_labeller(store, run_id, teacher, holder=f"teacher:{config.teacher}")
+
+
+def run_training(
+    config: TrainConfig, labeller_factory: Callable[..., Labeller | None] = _scripted_labeller
+) -> None:
+    """Run (or resume) `config` to completion; errors are recorded in the store and re-raised."""
+    check_task(config.task)
+    validate(config)
+    run_dir = config.resolved_run_dir()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    with Store.open(run_dir) as store:
+        run_id = _open_run(config, store)
+        try:
+            trainer = TRAINERS[config.algo](config, store, run_id, labeller_factory(config, store, run_id))
+            if config.resume:
+                trainer.load_checkpoint()
+            trainer.run(progress_bar=config.progress)
+            store.set_run_status(run_id, "finished")
+        except BaseException as error:
+            store.set_error(run_id, f"{type(error).__name__}: {error}")
+            raise
+
+
+def train_main(config: TrainConfig) -> int:
+    """`rune train`: a headless run with a scripted teacher; clear one-line errors on bad input."""
+    if config.teacher == "human":
+        print("rune train: --teacher human needs people: use `rune serve` for that", file=sys.stderr)
+        return 2
+    try:
+        run_training(config)
+    except (UnknownTaskError, ConfigError, StoreError) as error:
+        print(f"rune train: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rune train: interrupted; continue with --resume", file=sys.stderr)
+        return 130
+    return 0

@@ -1,0 +1,90 @@
+"""End to end: tiny `rune train` runs through the real store, MetaWorld and a scripted teacher."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rune.store import Store
+
+TINY = [
+    "--task", "reach-v3", "--teacher", "oracle", "--feedback", "40", "--steps", "2200",
+    "--seed-steps", "200", "--unsup-steps", "300", "--session-interval", "500", "--session-size", "10",
+    "--segment-length", "10", "--max-episode-steps", "100", "--eval-every", "1000", "--eval-episodes", "1",
+    "--checkpoint-every", "250", "--sac.hidden", "32", "--sac.batch-size", "64", "--ensemble-size", "2",
+    "--no-progress", "--threads", "1", "--epic-samples", "200",
+]  # fmt: skip
+
+
+def _train(run_dir: Path, *extra: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    command = [sys.executable, "-m", "rune", "train", *TINY, "--run-dir", str(run_dir), *extra]
+    return subprocess.run(command, capture_output=True, text=True, check=check, timeout=600)
+
+
+def _labels(run_dir: Path) -> list[tuple[int, int, str]]:
+    with Store.open(run_dir) as store:
+        run_id = store.runs()[0].id
+        return [(lq.query.session, lq.query.id, lq.label.choice) for lq in store.labelled_queries(run_id)]
+
+
+def test_tiny_run_learns_from_40_labels_and_is_deterministic(tmp_path: Path) -> None:
+    _train(tmp_path / "a")
+    _train(tmp_path / "b", "--seed", "0")
+    labels_a, labels_b = _labels(tmp_path / "a"), _labels(tmp_path / "b")
+    assert len(labels_a) == 40
+    assert [c for *_, c in labels_a] == [c for *_, c in labels_b]
+    metrics = (tmp_path / "a" / "metrics.csv").read_text()
+    assert "eval/success_rate" in metrics and "reward/accuracy" in metrics
+    with Store.open(tmp_path / "a") as store:
+        run = store.runs()[0]
+        assert run.status == "finished"
+        assert [e.message for e in store.events(run.id, kind="phase")][-1] == "done"
+
+
+def test_killed_run_resumes_without_losing_or_repeating_a_label(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    command = [sys.executable, "-m", "rune", "train", *TINY, "--run-dir", str(run_dir)]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and process.poll() is None:
+        if (run_dir / "checkpoint.pt").exists() and (run_dir / "store.sqlite").exists():
+            with Store.open(run_dir) as store:
+                if store.runs() and store.count_labels(store.runs()[0].id) >= 20:
+                    break
+        time.sleep(0.2)
+    assert process.poll() is None, process.stderr.read() if process.stderr else ""
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    before = _labels(run_dir)
+    _train(run_dir, "--resume")
+    after = _labels(run_dir)
+    assert after[: len(before)] == before
+    assert len(after) == 40 and len({query for _, query, _ in after}) == 40
+    with Store.open(run_dir) as store:
+        run_id = store.runs()[0].id
+        assert store.get_run(run_id).status == "finished"  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--task", "door-clsoe-v3"], "door-close-v3"),
+        (["--session-size", "0"], "--session-size must be positive"),
+        (["--teacher", "human"], "rune serve"),
+    ],
+)
+def test_bad_options_get_one_line_errors(tmp_path: Path, args: list[str], message: str) -> None:
+    result = _train(tmp_path / "bad", *args, check=False)
+    assert result.returncode != 0
+    assert message in result.stderr and "Traceback" not in result.stderr
+
+
+def test_resume_of_nothing_says_what_to_do(tmp_path: Path) -> None:
+    result = _train(tmp_path / "empty", "--resume", check=False)
+    assert result.returncode != 0 and "without --resume" in result.stderr and "Traceback" not in result.stderr
