@@ -8,6 +8,7 @@ import tyro
 
 from app.config import ServeConfig
 from rune.config import TrainConfig
+from rune.experiment import ExperimentConfig, experiment_main
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +110,7 @@ def main(argv: list[str] | None = None) -> None:
     """Entry point of the `rune` console script."""
     commands = {
         "train": TrainConfig,
+        "experiment": ExperimentConfig,
         "serve": ServeConfig,
         "export": ExportArgs,
         "import": ImportArgs,
@@ -118,6 +120,7 @@ def main(argv: list[str] | None = None) -> None:
     args = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="rune")  # type: ignore[arg-type]
     handlers = {
         TrainConfig: _train,
+        ExperimentConfig: experiment_main,
         ServeConfig: _serve,
         ExportArgs: _export,
         ImportArgs: _import,

@@ -4,13 +4,23 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from rune.buffer import ReplayBuffer
 from rune.envs import MetaWorldEnv
-from rune.sac import SAC
+
+
+class Policy(Protocol):
+    """What acting needs of an agent (SAC's and PPO's both are one)."""
+
+    device: torch.device
+
+    def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        """Actions for observations (B, obs_dim) or (obs_dim,)."""
+        ...
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,7 +55,7 @@ class Collector:
         self.episode_return = 0.0
         self.episode_success = False
 
-    def act(self, agent: SAC | None, rng: np.random.Generator) -> np.ndarray:
+    def act(self, agent: Policy | None, rng: np.random.Generator) -> np.ndarray:
         """The next action: uniform when `agent` is None, else a sample from the policy."""
         if agent is None:
             return rng.uniform(-1.0, 1.0, self.env.act_dim).astype(np.float32)
@@ -83,7 +93,7 @@ class EvalStats:
     """Mean true return per episode."""
 
 
-def evaluate(agent: SAC, env: MetaWorldEnv, episodes: int) -> EvalStats:
+def evaluate(agent: Policy, env: MetaWorldEnv, episodes: int) -> EvalStats:
     """Run `episodes` deterministic episodes and report success rate and mean true return."""
     successes, returns = [], []
     for _ in range(episodes):

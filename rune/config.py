@@ -6,10 +6,14 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
+from rune.ppo import PPOConfig
 from rune.sac import SACConfig
 
 Method = Literal["rune", "pebble", "statent", "disagreement", "icm"]
 """`rune`: ensemble-std bonus; `pebble`: no bonus; the rest: the paper's exploration baselines."""
+
+PPO_METHODS: tuple[Method, ...] = ("rune", "pebble")
+"""Methods PrefPPO supports (the paper compares PrefPPO with and without RUNE)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +99,8 @@ class TrainConfig:
     """Show a progress bar."""
     sac: SACConfig = dataclasses.field(default_factory=SACConfig)
     """SAC hyperparameters."""
+    ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
+    """PPO hyperparameters (with `--algo ppo`)."""
 
     def resolved_run_dir(self) -> Path:
         """The run directory, defaulted from task, method and seed."""
@@ -119,8 +125,10 @@ def validate(config: TrainConfig) -> None:
             raise ConfigError(f"--{name} must be positive, got {value}")
     if config.feedback < 0 or config.seed_steps < 0 or config.unsup_steps < 0 or config.eval_episodes < 0:
         raise ConfigError("--feedback, --seed-steps, --unsup-steps and --eval-episodes must not be negative")
-    if config.seed_steps < config.sac.batch_size:
+    if config.algo == "sac" and config.seed_steps < config.sac.batch_size:
         raise ConfigError(f"--seed-steps must be at least the SAC batch size ({config.sac.batch_size})")
+    if config.algo == "ppo":
+        _validate_ppo(config)
     if config.segment_length > config.max_episode_steps:
         raise ConfigError(
             f"--segment-length {config.segment_length} exceeds the episode length {config.max_episode_steps}"
@@ -135,3 +143,22 @@ def validate(config: TrainConfig) -> None:
     if config.teacher != "human" and config.teacher not in TEACHERS:
         names = ", ".join([*TEACHERS, "human"])
         raise ConfigError(f"unknown --teacher {config.teacher!r}: choose one of {names}")
+
+
+def _validate_ppo(config: TrainConfig) -> None:
+    """The checks `--algo ppo` adds."""
+    if config.method not in PPO_METHODS:
+        raise ConfigError(
+            f"--algo ppo runs --method {' or '.join(PPO_METHODS)} (PrefPPO + RUNE, PrefPPO); "
+            f"--method {config.method} needs --algo sac"
+        )
+    p = config.ppo
+    positive = {
+        "rollout-steps": p.rollout_steps, "minibatch-size": p.minibatch_size, "epochs": p.epochs,
+        "unsup-epochs": p.unsup_epochs, "lr": p.lr,
+    }  # fmt: skip
+    for name, value in positive.items():
+        if value <= 0:
+            raise ConfigError(f"--ppo.{name} must be positive, got {value}")
+    if config.seed_steps + config.unsup_steps <= config.knn_k:
+        raise ConfigError(f"--seed-steps + --unsup-steps must exceed --knn-k ({config.knn_k})")

@@ -116,13 +116,14 @@ def sample_candidates(
     n_pairs: int,
     rng: np.random.Generator,
 ) -> CandidatePairs:
-    """Draw `n_pairs` pairs of distinct segments, each start uniform (with replacement) over `starts`.
+    """Draw `n_pairs` pairs of two different starts, each uniform (with replacement) over `starts`.
 
     Args:
         obs: (T, obs_dim) observations of the steps the segments are cut from (a replay buffer's).
         act: (T, act_dim) actions of those steps.
         starts: Indices into the step arrays where a whole segment begins, at least two: the
-            caller decides which (for example, only the most recent episodes').
+            caller decides which (for example, only the most recent episodes'). A segment that
+            runs past the end of the arrays continues at their start, as in a ring buffer.
         segment_length: Steps per segment, H.
         n_pairs: Candidate pairs: queries to ask times the oversampling factor.
         rng: Draws the pairs.

@@ -294,7 +294,7 @@ class RunTrainer(Protocol):
     def run(self, progress_bar: bool) -> None: ...
 
 
-TrainerFactory = Callable[[TrainConfig, Store, str, Callable[[], None] | None], RunTrainer]
+TrainerFactory = Callable[[TrainConfig, Store, str, Labeller | None], RunTrainer]
 """`(config, store, run_id, labeller) -> trainer`, as `Trainer` is called."""
 
 

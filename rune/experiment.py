@@ -1,0 +1,466 @@
+"""`rune experiment`: a grid of runs (tasks x algorithms x methods x label budgets x seeds) and its summary.
+
+Every cell of the grid is an ordinary run directory, `OUT/TASK/METHOD-fFEEDBACK-sSEED` (METHOD is
+prefixed `ppo-` for PrefPPO), trained by `rune.train.run_training` with a scripted teacher, so any
+cell can be inspected, exported or resumed like a run of `rune train`. Running the same command
+again skips the finished cells and resumes the others from their checkpoints.
+
+Cells run in local processes (`--workers N`, started with spawn, one fresh process per cell) or,
+with `--ray-address`, as Ray tasks (then OUT must be on a filesystem every node shares, and rune
+installed on each). Afterwards `OUT/summary.md` holds the paper's Table 1 for the
+grid (mean ± sample std over seeds of the final evaluation's success rate) and `OUT/curves/` one
+learning-curve PNG per task and budget, comparing the methods.
+
+The command line builds `ExperimentConfig` before it knows which subcommand runs, so this module
+imports no more than `rune.config` does: training, plotting and Ray are imported where used.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import csv
+import dataclasses
+import importlib.util
+import multiprocessing
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Literal
+
+from rune.config import PPO_METHODS, ConfigError, Method, TrainConfig, validate
+
+Algo = Literal["sac", "ppo"]
+CellState = Literal["new", "finished", "resume", "restart"]
+
+METRICS_CSV = "metrics.csv"
+"""A run directory's metrics file (`rune.train.METRICS_CSV`, named here to keep this import light)."""
+SUCCESS = "eval/success_rate"
+RETURN = "eval/return"
+
+LABELS: dict[tuple[str, str], str] = {
+    ("sac", "pebble"): "PEBBLE",
+    ("sac", "rune"): "PEBBLE + RUNE",
+    ("sac", "statent"): "PEBBLE + StateEnt",
+    ("sac", "disagreement"): "PEBBLE + Disagreement",
+    ("sac", "icm"): "PEBBLE + ICM",
+    ("ppo", "pebble"): "PrefPPO",
+    ("ppo", "rune"): "PrefPPO + RUNE",
+}
+"""How the summary names each (algorithm, method), as the paper does."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """A grid of headless runs with a scripted teacher, and its summary table and learning curves."""
+
+    out: Path = Path("experiments")
+    """Directory of the grid: a run directory per cell, summary.md and curves/."""
+    tasks: tuple[str, ...] = ("door-close-v3",)
+    """MetaWorld v3 tasks."""
+    methods: tuple[Method, ...] = ("rune", "pebble")
+    """Exploration methods to compare."""
+    algos: tuple[Algo, ...] = ("sac",)
+    """RL algorithms: `sac` (PEBBLE) and/or `ppo` (PrefPPO, which runs rune and pebble only)."""
+    feedback: tuple[int, ...] = (1000,)
+    """Label budgets."""
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    """Seeds; each (task, algo, method, budget) is run once per seed."""
+    base: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    """Every other option of the runs (`--base.steps`, `--base.sac.hidden`, ...); no progress bars."""
+    workers: int = 1
+    """Cells trained at once in local processes; each gets cores / workers torch threads (and asks Ray
+    for as many CPUs) unless `--base.threads` says otherwise."""
+    ray_address: str | None = None
+    """Run the cells as Ray tasks on this cluster address (`local` starts one here, `auto` joins one)."""
+    summary_only: bool = False
+    """Train nothing: summarise what the run directories already hold."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One run of the grid."""
+
+    task: str
+    """MetaWorld task."""
+    algo: Algo
+    """RL algorithm."""
+    method: Method
+    """Exploration method."""
+    feedback: int
+    """Label budget."""
+    seed: int
+    """Seed."""
+
+    @property
+    def method_key(self) -> str:
+        """The method as directories name it: `rune`, or `ppo-rune` for PrefPPO."""
+        return self.method if self.algo == "sac" else f"{self.algo}-{self.method}"
+
+    @property
+    def label(self) -> str:
+        """The method as the summary names it."""
+        return LABELS.get((self.algo, self.method), self.method_key)
+
+    def run_dir(self, out: Path) -> Path:
+        """OUT/TASK/METHOD-fFEEDBACK-sSEED."""
+        return out / self.task / f"{self.method_key}-f{self.feedback}-s{self.seed}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Outcome:
+    """How training one cell ended (what a worker sends back)."""
+
+    error: str | None
+    """The error as one line, or None when the run finished."""
+    seconds: float
+    """Wall time spent on it."""
+
+
+def grid(config: ExperimentConfig) -> list[Cell]:
+    """Every cell of the grid, PrefPPO's unsupported methods left out."""
+    return [
+        Cell(task, algo, method, feedback, seed)
+        for task in config.tasks
+        for feedback in config.feedback
+        for algo in config.algos
+        for method in config.methods
+        if algo == "sac" or method in PPO_METHODS
+        for seed in config.seeds
+    ]
+
+
+def cell_config(config: ExperimentConfig, cell: Cell, resume: bool) -> TrainConfig:
+    """The `TrainConfig` of one cell: the base options with the cell's own."""
+    threads = config.base.threads or max(1, (os.cpu_count() or 1) // max(1, config.workers))
+    return dataclasses.replace(
+        config.base, task=cell.task, algo=cell.algo, method=cell.method, feedback=cell.feedback,
+        seed=cell.seed, run_dir=cell.run_dir(config.out), resume=resume, progress=False, threads=threads,
+    )  # fmt: skip
+
+
+def cell_state(run_dir: Path) -> CellState:
+    """Whether a cell is still to start, finished, resumable, or to start again from scratch.
+
+    A run that died before its first checkpoint has nothing to resume: it starts again.
+    """
+    from rune.store import Store
+    from rune.train import CHECKPOINT
+
+    if not (run_dir / "store.sqlite").exists():
+        return "restart" if run_dir.exists() else "new"
+    with Store.open(run_dir, create=False) as store:
+        run = store.get_run(run_dir.name)
+    if run is not None and run.status == "finished":
+        return "finished"
+    return "resume" if run is not None and (run_dir / CHECKPOINT).exists() else "restart"
+
+
+def train_cell(config: TrainConfig) -> Outcome:
+    """Train one cell to the end in this process (the function workers run)."""
+    from rune.train import run_training
+
+    start = time.monotonic()
+    try:
+        run_training(config)
+    except Exception as error:
+        return Outcome(f"{type(error).__name__}: {error}", time.monotonic() - start)
+    return Outcome(None, time.monotonic() - start)
+
+
+Report = Callable[[TrainConfig, Outcome], None]
+"""Called once per cell as it ends."""
+
+
+def run_local(configs: Sequence[TrainConfig], workers: int, report: Report) -> None:
+    """Train `configs` in `workers` spawned processes, a fresh process per cell."""
+    context = multiprocessing.get_context("spawn")
+    pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, max_tasks_per_child=1)
+    try:
+        futures = {pool.submit(train_cell, c): c for c in configs}
+        for future in concurrent.futures.as_completed(futures):
+            try:
+                outcome = future.result()
+            except Exception as error:  # the worker process died (killed, out of memory)
+                outcome = Outcome(f"{type(error).__name__}: {error}", float("nan"))
+            report(futures[future], outcome)
+    finally:
+        # On an interrupt, cells not yet started must not start: they resume next time.
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayMissingError(RuntimeError):
+    """`--ray-address` was given but Ray is not installed."""
+
+
+def run_ray(configs: Sequence[TrainConfig], address: str, report: Report) -> None:
+    """Train `configs` as Ray tasks, each asking for as many CPUs as its torch threads."""
+    import ray
+
+    ray.init(address=address)
+    try:
+        task = ray.remote(train_cell)
+        pending = {task.options(num_cpus=c.threads or 1).remote(c): c for c in configs}
+        while pending:
+            (done,), _ = ray.wait(list(pending), num_returns=1)
+            try:
+                outcome = ray.get(done)
+            except Exception as error:  # the task's worker died
+                outcome = Outcome(f"{type(error).__name__}: {error}", float("nan"))
+            report(pending.pop(done), outcome)
+    finally:
+        ray.shutdown()
+
+
+# --------------------------------------------------------------------------------------------------
+# Summary
+# --------------------------------------------------------------------------------------------------
+
+
+def read_metrics(path: Path) -> dict[str, dict[int, float]]:
+    """A run's metrics.csv as name -> {step: value}; a step logged twice (after a resume) keeps the last."""
+    series: dict[str, dict[int, float]] = {}
+    if not path.exists():
+        return series
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            series.setdefault(row["name"], {})[int(row["step"])] = _number(row["value"])
+    return series
+
+
+_FLAGS = {"True": 1.0, "False": 0.0}
+"""How metrics.csv spells flags logged as Python bools."""
+
+
+def _number(text: str) -> float:
+    return _FLAGS[text] if text in _FLAGS else float(text)
+
+
+@dataclasses.dataclass(frozen=True)
+class CellResult:
+    """What a cell's run directory says about it."""
+
+    cell: Cell
+    """The cell."""
+    finished: bool
+    """Whether its run reached its step budget."""
+    metrics: dict[str, dict[int, float]]
+    """Its metrics, name -> {step: value}."""
+
+    def final(self, name: str) -> float | None:
+        """The metric's value at the last step it was logged (the final evaluation), if finished."""
+        series = self.metrics.get(name)
+        return series[max(series)] if self.finished and series else None
+
+
+def collect_results(config: ExperimentConfig) -> list[CellResult]:
+    """Read every cell's run directory."""
+    results = []
+    for cell in grid(config):
+        run_dir = cell.run_dir(config.out)
+        finished = cell_state(run_dir) == "finished"
+        results.append(CellResult(cell, finished, read_metrics(run_dir / METRICS_CSV)))
+    return results
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (ddof 1; 0 for a single value)."""
+    n = len(values)
+    mean = sum(values) / n
+    return mean, (sum((v - mean) ** 2 for v in values) / (n - 1)) ** 0.5 if n > 1 else 0.0
+
+
+def _groups(results: Iterable[CellResult]) -> dict[tuple[str, int, str], list[CellResult]]:
+    """Results by (task, feedback, method label), seeds together, in grid order."""
+    groups: dict[tuple[str, int, str], list[CellResult]] = {}
+    for r in results:
+        groups.setdefault((r.cell.task, r.cell.feedback, r.cell.label), []).append(r)
+    return groups
+
+
+def _cell_text(values: Sequence[float], digits: int) -> str:
+    if not values:
+        return "–"
+    mean, std = mean_std(values)
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def summary_table(results: Sequence[CellResult]) -> str:
+    """Markdown table: final success rate and true return per (task, feedback, method), over seeds."""
+    lines = [
+        "| Task | Feedback | Method | Success rate | Return | Seeds |",
+        "|---|---:|---|---:|---:|---:|",
+    ]
+    for (task, feedback, label), group in _groups(results).items():
+        success = [v for r in group if (v := r.final(SUCCESS)) is not None]
+        returns = [v for r in group if (v := r.final(RETURN)) is not None]
+        done = sum(r.finished for r in group)
+        lines.append(
+            f"| {task} | {feedback} | {label} | {_cell_text(success, 2)} | {_cell_text(returns, 0)} | "
+            f"{done}/{len(group)} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_curves(results: Sequence[CellResult], out: Path) -> list[Path]:
+    """One PNG per (task, feedback): success rate and true return against env steps, a line per method
+    (mean over the seeds that reached each step, band ± one std)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    panels: dict[tuple[str, int], dict[str, list[CellResult]]] = {}
+    for (task, feedback, label), group in _groups(results).items():
+        panels.setdefault((task, feedback), {})[label] = group
+    paths = []
+    for (task, feedback), methods in panels.items():
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+        fig.suptitle(f"{task}, {feedback} labels")
+        for ax, name, title in zip(axes, (SUCCESS, RETURN), ("success rate", "true return"), strict=True):
+            for label, group in methods.items():
+                steps, mean, std = _curve([r.metrics.get(name, {}) for r in group])
+                if steps:
+                    (line,) = ax.plot(steps, mean, label=label)
+                    low = [m - s for m, s in zip(mean, std, strict=True)]
+                    high = [m + s for m, s in zip(mean, std, strict=True)]
+                    ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
+            ax.set(xlabel="environment steps", ylabel=title)
+            ax.grid(alpha=0.3)
+        axes[0].set_ylim(-0.05, 1.05)
+        axes[0].legend(loc="best", fontsize="small")
+        path = out / f"{task}-f{feedback}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def _curve(series: Sequence[dict[int, float]]) -> tuple[list[int], list[float], list[float]]:
+    """Steps, mean and std over the seeds' series, at every step any seed logged."""
+    per_step: dict[int, list[float]] = {}
+    for one in series:
+        for step, value in one.items():
+            per_step.setdefault(step, []).append(value)
+    steps = sorted(per_step)
+    stats = [mean_std(per_step[s]) for s in steps]
+    return steps, [m for m, _ in stats], [s for _, s in stats]
+
+
+def write_summary(config: ExperimentConfig) -> str:
+    """Write OUT/summary.md and OUT/curves/*.png from the run directories; return the markdown."""
+    results = collect_results(config)
+    curves = plot_curves(results, config.out / "curves")
+    base = config.base
+    text = "\n".join([
+        "# Experiment summary",
+        "",
+        f"Success rate and true return of the deterministic policy over {base.eval_episodes} evaluation "
+        f"episodes at the end of training ({base.steps} environment steps), mean ± sample std over "
+        f"seeds; teacher `{base.teacher}`.",
+        "",
+        summary_table(results),
+        "",
+        *[f"![{p.stem}](curves/{p.name})" for p in curves],
+        "",
+    ])  # fmt: skip
+    (config.out / "summary.md").write_text(text)
+    return text
+
+
+# --------------------------------------------------------------------------------------------------
+# The command
+# --------------------------------------------------------------------------------------------------
+
+
+PER_CELL = {"task": "tasks", "algo": "algos", "method": "methods", "feedback": "feedback", "seed": "seeds",
+            "run_dir": "out", "resume": None}  # fmt: skip
+"""Options of `base` that each cell sets, and the grid option to use instead."""
+
+
+def _check(config: ExperimentConfig) -> None:
+    """Every cell's options must be valid before any training starts."""
+    from rune.envs import check_task
+
+    defaults = TrainConfig()
+    for name, instead in PER_CELL.items():
+        if getattr(config.base, name) != getattr(defaults, name):
+            flag = name.replace("_", "-")
+            hint = f": use --{instead}" if instead else " (cells resume by themselves)"
+            raise ConfigError(f"--base.{flag} is set per cell{hint}")
+    for task in config.tasks:
+        check_task(task)
+    if config.ray_address is not None and importlib.util.find_spec("ray") is None:
+        raise RayMissingError("--ray-address needs Ray: pip install 'rune-hitl[ray]'")
+    if config.workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {config.workers}")
+    if config.base.teacher == "human":
+        raise ConfigError("--base.teacher human needs people: experiments use scripted teachers")
+    cells = grid(config)
+    if not cells:
+        raise ConfigError("the grid is empty: give at least one task, algo, method, budget and seed")
+    for cell in cells:
+        validate(cell_config(config, cell, resume=False))
+
+
+def _pending(config: ExperimentConfig) -> tuple[list[TrainConfig], int]:
+    """Configs of the cells still to train (directories of runs that cannot resume are cleared) and
+    the number already finished."""
+    todo, finished = [], 0
+    for cell in grid(config):
+        run_dir = cell.run_dir(config.out)
+        state = cell_state(run_dir)
+        if state == "finished":
+            finished += 1
+            continue
+        if state == "restart":
+            print(f"rune experiment: {run_dir} stopped before its first checkpoint: starting it again")
+            shutil.rmtree(run_dir)
+        todo.append(cell_config(config, cell, resume=state == "resume"))
+    return todo, finished
+
+
+def _train(config: ExperimentConfig) -> int:
+    """Train every unfinished cell; return how many failed."""
+    todo, finished = _pending(config)
+    print(f"rune experiment: {len(todo)} runs to train, {finished} already finished, in {config.out}")
+    failures = 0
+    ended = 0
+
+    def report(run: TrainConfig, outcome: Outcome) -> None:
+        nonlocal failures, ended
+        ended += 1
+        where = run.resolved_run_dir().relative_to(config.out)
+        status = f"failed: {outcome.error}" if outcome.error else "finished"
+        print(f"[{ended}/{len(todo)}] {where} {status} ({outcome.seconds / 60:.1f} min)", flush=True)
+        failures += outcome.error is not None
+
+    if todo and config.ray_address is not None:
+        run_ray(todo, config.ray_address, report)
+    elif todo:
+        run_local(todo, min(config.workers, len(todo)), report)
+    return failures
+
+
+def experiment_main(config: ExperimentConfig) -> int:
+    """`rune experiment`: train the grid's unfinished cells, then write and print the summary."""
+    from rune.envs import UnknownTaskError
+
+    # Absolute, so the run directories mean the same to every worker (Ray's run elsewhere).
+    config = dataclasses.replace(config, out=config.out.absolute())
+    try:
+        _check(config)
+        failures = 0 if config.summary_only else _train(config)
+    except (UnknownTaskError, ConfigError, RayMissingError) as error:
+        print(f"rune experiment: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rune experiment: interrupted; run the same command again to continue", file=sys.stderr)
+        return 130
+    print(write_summary(config))
+    if failures:
+        print(f"rune experiment: {failures} runs failed; run the command again to retry", file=sys.stderr)
+    return 1 if failures else 0

@@ -1,0 +1,293 @@
+"""PrefPPO (B-Pref's on-policy preference learner) and PrefPPO + RUNE, one rollout at a time.
+
+Phases, in order: PPO on the k-NN state-entropy reward until the first feedback session (B-Pref's
+unsupervised pre-training; for PPO the `seed_steps` count as pre-training too, since a fresh
+Gaussian policy already acts at random and off-policy random steps would be of no use to it);
+then, every `session_interval` steps while the label budget lasts, a feedback session through the
+same `FeedbackLoop` and store as PEBBLE's; PPO on the learned reward throughout.
+
+Each rollout's reward is computed when the rollout is complete, from the reward model of that
+moment: r = ensemble mean + beta_t * ensemble std for `rune`, the mean alone for `pebble`. The
+paper's PrefPPO + RUNE uses a constant beta of 0.01; here beta_t = beta0 * (1 - rho)^t as for
+PEBBLE, so pass `--beta0 0.01 --rho 0` to match it. A rollout ends early at a feedback session,
+so sessions fall on the same steps as in `Trainer`.
+
+PPO keeps no replay buffer. A `ReplayBuffer` of the most recent `candidate_episodes` episodes holds
+the transitions that queries are drawn from and rendered, and that the state entropy is measured
+against; each rollout is read back from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import torch
+
+from rune.buffer import BufferSpec, ReplayBuffer
+from rune.collect import Collector, evaluate
+from rune.config import PPO_METHODS, ConfigError, TrainConfig
+from rune.envs import MetaWorldEnv
+from rune.epic import coverage_from_random_policy, epic_distance_to_true
+from rune.feedback import FeedbackLoop, reward_metrics
+from rune.intrinsic import ExponentialDecay, StateEntropyReward
+from rune.ppo import PPO, PPOStats, linear_clip_range
+from rune.reward_model import RewardEnsemble
+from rune.store import Store
+from rune.train import BUFFER, CHECKPOINT, METRICS_CSV, Labeller, MetricsLog, Phase, Progress
+
+PAUSE_POLL_SECONDS = 0.5
+"""How often a paused run checks whether it may go on."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Rollout:
+    """Where a rollout's transitions are in the buffer, and what PPO needs beyond them."""
+
+    slots: np.ndarray
+    """(T,) int64 buffer slots of the transitions, oldest first."""
+    act: np.ndarray
+    """(T, act_dim) float32 actions as sampled; the buffer holds them clipped, as executed."""
+    steps: np.ndarray
+    """(T,) int64 global env step of each transition, from 0."""
+
+    def __post_init__(self) -> None:
+        if not (self.slots.shape == self.steps.shape == self.act.shape[:1]):
+            raise ValueError(f"slots {self.slots.shape}, act {self.act.shape}, steps {self.steps.shape}")
+
+
+def ppo_metrics(stats: PPOStats) -> dict[str, float]:
+    """An update's stats for the metrics log."""
+    return {f"ppo/{k}": float(v) for k, v in dataclasses.asdict(stats).items()}
+
+
+class PPOTrainer:
+    """Runs one PrefPPO run to its step budget; the constructor and public methods are `Trainer`'s."""
+
+    def __init__(self, config: TrainConfig, store: Store, run_id: str, labeller: Labeller | None) -> None:
+        if config.method not in PPO_METHODS:  # `validate` says so first; this guards direct use
+            raise ConfigError(f"PrefPPO runs --method {' or '.join(PPO_METHODS)}, not {config.method}")
+        self.config, self.store, self.run_id = config, store, run_id
+        self.run_dir = config.resolved_run_dir()
+        self.device = torch.device(config.device)
+        self.rng = np.random.default_rng(config.seed)
+        episode = config.max_episode_steps
+        self.env = MetaWorldEnv(config.task, seed=config.seed, max_episode_steps=episode)
+        self.eval_env = MetaWorldEnv(config.task, seed=config.seed + 10_000, max_episode_steps=episode)
+        obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
+        capacity = max(config.candidate_episodes * config.max_episode_steps, config.ppo.rollout_steps)
+        self.buffer = ReplayBuffer(BufferSpec(capacity, obs_dim, act_dim, self.env.physics_dim))
+        self.agent = PPO(obs_dim, act_dim, config.ppo, self.device, seed=config.seed)
+        self.ensemble = RewardEnsemble(
+            obs_dim, act_dim, n_members=config.ensemble_size, device=self.device,
+            generator=torch.Generator().manual_seed(config.seed + 2),
+        )  # fmt: skip
+        self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
+        self.beta = ExponentialDecay(config.beta0 if config.method == "rune" else 0.0, config.rho)
+        self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
+        self.metrics = MetricsLog(store, run_id, self.run_dir / METRICS_CSV)
+        self.progress = Progress(
+            next_session_step=config.seed_steps + config.unsup_steps, next_eval_step=config.eval_every
+        )
+        coverage_rng = np.random.default_rng(config.seed + 5)
+        self.coverage = (
+            coverage_from_random_policy(self.eval_env, config.epic_samples, coverage_rng)
+            if config.epic_samples > 0
+            else None
+        )
+        self.phase: Phase | None = None
+        self.collector: Collector | None = None
+
+    # Bookkeeping.
+
+    def set_phase(self, phase: Phase) -> None:
+        """Record a phase change (the app shows it)."""
+        if phase != self.phase:
+            self.phase = phase
+            self.store.add_event(self.run_id, "phase", phase)
+
+    def save_checkpoint(self) -> None:
+        """Write agent, ensemble, counters, RNG and buffer, each atomically (always between rollouts)."""
+        self.buffer.save(self.run_dir / BUFFER)
+        state = {
+            "progress": dataclasses.asdict(self.progress),
+            "agent": self.agent.state_dict(),
+            "ensemble": self.ensemble.state_dict(),
+            "state_entropy": self.state_entropy.state_dict(),
+            "rng": self.rng.bit_generator.state,
+        }
+        tmp = self.run_dir / (CHECKPOINT + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(self.run_dir / CHECKPOINT)
+
+    def load_checkpoint(self) -> None:
+        """Continue from the run directory's last checkpoint."""
+        state = torch.load(self.run_dir / CHECKPOINT, map_location=self.device, weights_only=False)
+        self.buffer.load(self.run_dir / BUFFER)
+        self.progress = Progress(**state["progress"])
+        self.agent.load_state_dict(state["agent"])
+        self.ensemble.load_state_dict(state["ensemble"])
+        self.state_entropy.load_state_dict(state["state_entropy"])
+        self.rng.bit_generator.state = state["rng"]
+        # Queries asked after the checkpoint are in the store: wait for them, never ask again.
+        last = self.store.last_session(self.run_id)
+        if last is not None and last >= self.progress.session:
+            self.progress.awaiting, self.progress.session = last, last + 1
+        # A new episode starts on resume: the interrupted one is cut off where the buffer ends.
+        self.progress.episode += 1
+
+    # Phases.
+
+    def run(self, progress_bar: bool) -> None:
+        """Train until the step budget is spent."""
+        from tqdm import tqdm
+
+        p, c = self.progress, self.config
+        self.collector = Collector(self.env, self.buffer, p.episode)
+        bar = tqdm(total=c.steps, initial=p.env_step, disable=not progress_bar, unit="step")
+        if p.awaiting is not None:
+            self.finish_session(p.awaiting)
+        while p.env_step < c.steps:
+            self.wait_while_paused()
+            if self.session_due():
+                self.feedback_session()
+            before = p.env_step
+            self.rollout_and_update()
+            if p.env_step >= p.next_eval_step:
+                self.evaluate()
+            if p.env_step // c.checkpoint_every > before // c.checkpoint_every:
+                self.save_checkpoint()
+            bar.update(p.env_step - before)
+            bar.set_postfix(
+                phase=self.phase, success=f"{p.last_success:.2f}",
+                labels=f"{self.feedback.labels_used()}/{c.feedback}", refresh=False,
+            )  # fmt: skip
+        bar.close()
+        self.evaluate()
+        self.save_checkpoint()
+        self.set_phase("done")
+
+    def session_due(self) -> bool:
+        """Whether a feedback session should start now."""
+        return self.progress.env_step >= self.progress.next_session_step and self.feedback.budget_left() > 0
+
+    def rollout_length(self) -> int:
+        """Steps of the next rollout: PPO's rollout size, cut short by the budget or the next session."""
+        p, c = self.progress, self.config
+        n = min(c.ppo.rollout_steps, c.steps - p.env_step)
+        if p.next_session_step > p.env_step and self.feedback.budget_left() > 0:
+            n = min(n, p.next_session_step - p.env_step)
+        return n
+
+    def rollout_and_update(self) -> None:
+        """Collect one rollout, reward it, and run PPO's epochs on it."""
+        pretraining = self.progress.sessions_trained == 0
+        self.set_phase("pre-training" if pretraining else "learning")
+        rollout = self.collect_rollout(self.rollout_length())
+        reward = self.entropy_reward(rollout) if pretraining else self.learned_reward(rollout)
+        self.update_policy(rollout, reward, epochs=self.config.ppo.unsup_epochs if pretraining else None)
+
+    def collect_rollout(self, n: int) -> Rollout:
+        """`n` environment steps with the current policy; the buffer gets every transition."""
+        p, collector = self.progress, self.collector
+        assert collector is not None
+        actions = np.empty((n, self.env.act_dim), np.float32)
+        for t in range(n):
+            actions[t] = self.agent.act(torch.from_numpy(collector.obs).to(self.device)).cpu().numpy()
+            finished = collector.step(np.clip(actions[t], -1.0, 1.0))
+            p.env_step += 1
+            p.episode = collector.episode
+            if finished is not None:
+                episode = {"train/return": finished.true_return, "train/success": float(finished.success)}
+                self.metrics.log(p.env_step, episode)
+        # The buffer's capacity is at least a rollout, so the last n slots are this rollout's.
+        slots = (self.buffer.cursor - n + np.arange(n)) % self.buffer.spec.capacity
+        return Rollout(slots=slots, act=actions, steps=np.arange(p.env_step - n, p.env_step))
+
+    def entropy_reward(self, rollout: Rollout) -> np.ndarray:
+        """The normalised k-NN state entropy of each state against every state in the buffer."""
+        states = torch.from_numpy(self.buffer.obs[rollout.slots]).to(self.device)
+        reference = torch.from_numpy(self.buffer.obs[: self.buffer.size]).to(self.device)
+        return self.state_entropy(states, reference).cpu().numpy()
+
+    def learned_reward(self, rollout: Rollout) -> np.ndarray:
+        """Ensemble mean plus beta_t times ensemble std, on the actions as executed."""
+        mean, std = self.ensemble.predict(self.buffer.obs[rollout.slots], self.buffer.act[rollout.slots])
+        beta = np.array([self.beta(int(t)) for t in rollout.steps], np.float32)
+        return mean + beta * std
+
+    def update_policy(self, rollout: Rollout, reward: np.ndarray, epochs: int | None = None) -> None:
+        """GAE and PPO's epochs on a rewarded rollout, then the observation statistics."""
+        b, s, c = self.buffer, rollout.slots, self.config
+
+        def tensor(array: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(array).to(self.device)
+
+        batch = self.agent.rollout_batch(
+            tensor(b.obs[s]), tensor(rollout.act), tensor(b.next_obs[s]), reward,
+            terminated=b.terminated[s], episode_end=b.terminated[s] | b.truncated[s],
+        )  # fmt: skip
+        clip = linear_clip_range(c.ppo.clip_range, self.progress.env_step, c.steps, c.ppo.clip_decay)
+        stats = self.agent.update(batch, c.ppo.epochs if epochs is None else epochs, clip)
+        self.agent.observe(batch.obs)
+        self.metrics.log(self.progress.env_step, {**ppo_metrics(stats), "ppo/reward": float(reward.mean())})
+
+    def feedback_session(self) -> None:
+        """Ask a session's queries and learn from their answers."""
+        p = self.progress
+        session = p.session
+        self.feedback.ask(self.buffer, session, first=p.sessions_trained == 0)
+        p.awaiting, p.session = session, session + 1
+        p.next_session_step = p.env_step + self.config.session_interval
+        self.save_checkpoint()
+        self.finish_session(session)
+
+    def finish_session(self, session: int) -> None:
+        """Wait for a session's labels and train the ensemble on all labels so far.
+
+        Nothing is relabelled: every rollout is rewarded afresh by the ensemble of its moment.
+        """
+        first = self.progress.sessions_trained == 0
+        self.set_phase("waiting for labels")
+        self.feedback.wait(session, heartbeat=lambda: self.store.heartbeat(self.run_id))
+        self.set_phase("training the reward model")
+        stats = self.feedback.train_reward()
+        self.store.close_session(self.run_id, session)
+        self.progress.awaiting = None
+        if stats is None:  # every answer was a skip: nothing to learn from yet
+            return
+        if first:
+            self.agent.reset_critic()  # PrefPPO: the pre-trained value function valued the entropy reward
+        self.metrics.log(self.progress.env_step, reward_metrics(stats))
+        self.progress.sessions_trained += 1
+        self.save_checkpoint()
+
+    def evaluate(self) -> None:
+        """Deterministic episodes; success rate and true return into the metrics."""
+        # collect.evaluate is annotated for SAC but needs only `act(obs, deterministic)` and `device`.
+        stats = evaluate(self.agent, self.eval_env, self.config.eval_episodes)
+        p = self.progress
+        p.last_success, p.next_eval_step = stats.success_rate, p.env_step + self.config.eval_every
+        values = {
+            "eval/success_rate": stats.success_rate,
+            "eval/return": stats.mean_return,
+            "labels": float(self.feedback.labels_used()),
+            "beta": self.beta(p.env_step),
+        }
+        if self.coverage is not None and p.sessions_trained > 0:
+            values["reward/epic"] = epic_distance_to_true(
+                lambda obs, act: self.ensemble.predict(obs, act)[0], self.coverage
+            )
+        self.metrics.log(p.env_step, values)
+        self.store.heartbeat(self.run_id)
+
+    def wait_while_paused(self) -> None:
+        """Hold while the run is paused from the app (checked between rollouts)."""
+        self.store.heartbeat(self.run_id)
+        previous = self.phase
+        while (run := self.store.get_run(self.run_id)) is not None and run.status == "paused":
+            self.set_phase("paused")
+            time.sleep(PAUSE_POLL_SECONDS)
+        if previous is not None and self.phase == "paused":
+            self.set_phase(previous)
