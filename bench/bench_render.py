@@ -1,0 +1,226 @@
+"""Clip rendering speed: our fast path beside gymnasium's own `env.render()`, in one run.
+
+    .venv/bin/python bench/bench_render.py [--frames 100] [--repeats 3]
+
+Rows: frames per second re-rendering a stored door-close-v3 rollout at 224x224 from corner2
+(fast path, and with MetaWorld's full visual quality), gymnasium's `render_mode="rgb_array"` path
+on the same camera and size, then the seconds from two stored 50-step segments to a finished
+side-by-side MP4: rendered first and encoded after, or streamed into ffmpeg as frames are ready.
+Each figure is the fastest of `repeats` runs (the machine may be shared); the load average
+before and after is printed with the table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Callable
+
+from rune.render import select_backend
+
+select_backend()  # before gymnasium or MetaWorld import mujoco
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import tyro  # noqa: E402
+
+from rune.envs import MetaWorldEnv  # noqa: E402
+from rune.render import SegmentRenderer, encode_frames, encode_pair, render_pair_clip  # noqa: E402
+from rune.types import Segment  # noqa: E402
+
+TASK, CAMERA, SIZE = "door-close-v3", "corner2", 224
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Benchmark settings."""
+
+    frames: int = 100
+    """Frames per frames-per-second measurement."""
+    pair_length: int = 50
+    """Steps in each segment of a pair."""
+    slow_frames: int = 30
+    """Frames per measurement of the slow paths (quality=True, gymnasium)."""
+    repeats: int = 5
+    """Runs per figure (the fastest is reported)."""
+    threads: int = 2
+    """Render threads of the SegmentRenderer under test."""
+
+
+def stored_rollout(steps: int, seed: int = 0) -> Segment:
+    """A random-action rollout with its physics states, as the store would hold it."""
+    rng = np.random.default_rng(seed)
+    with MetaWorldEnv(TASK, seed) as env:
+        obs, physics, actions = [env.reset()], [], []
+        for _ in range(steps):
+            physics.append(env.physics_state())
+            actions.append(rng.uniform(-1, 1, env.act_dim).astype(np.float32))
+            obs.append(env.step(actions[-1]).obs)
+        assert env.task_state is not None
+        return Segment(
+            obs=np.stack(obs[:-1]),
+            act=np.stack(actions),
+            true_reward=np.zeros(steps, np.float32),
+            physics=np.stack(physics),
+            task_state=env.task_state,
+            episode=seed,
+            start=0,
+        )
+
+
+def window(segment: Segment, start: int, stop: int) -> Segment:
+    """Steps `start` to `stop` of a segment."""
+    cut = slice(start, stop)
+    return dataclasses.replace(
+        segment,
+        obs=segment.obs[cut],
+        act=segment.act[cut],
+        true_reward=segment.true_reward[cut],
+        physics=segment.physics[cut],
+        start=segment.start + start,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Timing:
+    """One measured run."""
+
+    wall: float
+    """Wall-clock seconds."""
+    cpu: float
+    """CPU seconds of this process's threads and of its finished children (ffmpeg)."""
+
+
+def cpu_seconds() -> float:
+    """CPU time used so far by this process and its waited-for children."""
+    times = os.times()
+    return times.user + times.system + times.children_user + times.children_system
+
+
+def fastest(run: Callable[[], object], repeats: int) -> Timing:
+    """The fastest of `repeats` timed calls of `run()`, after one warm-up call.
+
+    The fastest, not the median: on a shared machine the slower runs measure the neighbours.
+    """
+    run()
+    timings = []
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), cpu_seconds()
+        run()
+        timings.append(Timing(time.perf_counter() - wall, cpu_seconds() - cpu))
+    return min(timings, key=lambda timing: timing.wall)
+
+
+def per_frame(timing: Timing, frames: int, label: str) -> tuple[str, str, str]:
+    """A table row: frames per second, and CPU milliseconds per frame."""
+    return label, f"{frames / timing.wall:.1f} frames/s", f"{timing.cpu / frames * 1e3:.1f} ms/frame"
+
+
+def seconds(timing: Timing, label: str, note: str = "") -> tuple[str, str, str]:
+    """A table row: wall seconds, and CPU seconds."""
+    return label, f"{timing.wall:.2f} s{note}", f"{timing.cpu:.2f} s"
+
+
+def gymnasium_render(frames: int, repeats: int) -> Timing:
+    """The fastest of `repeats` runs of `frames` calls of gymnasium's own render path (steps not timed)."""
+    # corner2 through gymnasium comes out upside down; only its speed matters here.
+    env = gym.make(
+        "Meta-World/MT1", env_name=TASK, render_mode="rgb_array", camera_name=CAMERA, width=SIZE, height=SIZE
+    )
+    env.reset(seed=0)
+    timings = []
+    for _ in range(repeats + 1):
+        wall = cpu = 0.0
+        for _ in range(frames):
+            env.step(env.action_space.sample())
+            start_wall, start_cpu = time.perf_counter(), cpu_seconds()
+            env.render()
+            wall, cpu = wall + time.perf_counter() - start_wall, cpu + cpu_seconds() - start_cpu
+        timings.append(Timing(wall, cpu))
+    env.close()
+    return min(timings[1:], key=lambda timing: timing.wall)
+
+
+Row = tuple[str, str, str]
+
+
+def bench_ours(args: Args, rollout: Segment) -> tuple[list[Row], float]:
+    """Rows for our renderer and encoder; also our fast-path frames per second."""
+    n = args.pair_length
+    segment, first, second = window(rollout, 0, args.frames), window(rollout, 0, n), window(rollout, n, 2 * n)
+    start = time.perf_counter()
+    with SegmentRenderer(TASK, SIZE, SIZE, camera=CAMERA, threads=args.threads) as renderer:
+        rows = [
+            ("open SegmentRenderer: first render thread ready", f"{time.perf_counter() - start:.2f} s", "")
+        ]
+        serving = renderer.wait_ready()
+        rows.append(
+            (
+                f"  all {args.threads} threads ready ({serving} serving)",
+                f"{time.perf_counter() - start:.2f} s",
+                "",
+            )
+        )
+        # The figures that matter first, while the machine is as quiet as it will be.
+        fast = fastest(lambda: renderer.render_segment(segment), args.repeats)
+        streamed = fastest(lambda: render_pair_clip(renderer, first, second), args.repeats)
+        frames0, frames1 = renderer.render_segment(first), renderer.render_segment(second)
+        encode = fastest(lambda: encode_pair(frames0, frames1), args.repeats)
+        kib = len(encode_pair(frames0, frames1)) / 1024
+        serial = fastest(
+            lambda: encode_pair(renderer.render_segment(first), renderer.render_segment(second)), args.repeats
+        )
+        gif = fastest(lambda: encode_frames(list(np.concatenate([frames0, frames1], 2)), fmt="gif"), 1)
+    with SegmentRenderer(TASK, SIZE, SIZE, camera=CAMERA, threads=1) as renderer:
+        one = fastest(lambda: renderer.render_segment(segment), args.repeats)
+    pair = f"{n}+{n} pair"
+    rows += [
+        per_frame(
+            fast, args.frames, f"ours, fast path, {args.threads} render threads, {SIZE}x{SIZE} {CAMERA}"
+        ),
+        per_frame(one, args.frames, "ours, fast path, 1 render thread"),
+        seconds(encode, f"encode one {pair} ({2 * SIZE + 4}x{SIZE} H.264), frames ready", f", {kib:.0f} KiB"),
+        seconds(serial, f"{pair}: render_segment x2, then encode_pair"),
+        seconds(streamed, f"{pair}: render_pair_clip (streamed into ffmpeg)"),
+        seconds(gif, f"{pair}: GIF fallback encode, frames ready"),
+    ]
+    return rows, args.frames / fast.wall
+
+
+def bench_slow_paths(args: Args, rollout: Segment) -> tuple[list[Row], float]:
+    """Rows for MetaWorld's full visual quality and for gymnasium; also gymnasium's frames per second."""
+    slow = window(rollout, 0, args.slow_frames)
+    with SegmentRenderer(TASK, SIZE, SIZE, camera=CAMERA, quality=True, threads=1) as renderer:
+        quality = fastest(lambda: renderer.render_segment(slow), args.repeats)
+    reference = gymnasium_render(args.slow_frames, args.repeats)
+    rows = [
+        per_frame(
+            quality, args.slow_frames, "ours, quality=True (shadows, reflections, skybox, MSAA), 1 thread"
+        ),
+        per_frame(reference, args.slow_frames, "gymnasium env.render() (MT1, rgb_array)"),
+    ]
+    return rows, args.slow_frames / reference.wall
+
+
+def print_table(rows: list[Row]) -> None:
+    """The rows, aligned, under a header."""
+    header: Row = ("measure", "wall", "CPU (all threads + ffmpeg)")
+    widths = [max(len(row[i]) for row in [header, *rows]) for i in range(2)]
+    for name, wall, cpu in [header, *rows]:
+        print(f"{name:<{widths[0]}}  {wall:<{widths[1]}}  {cpu}")
+
+
+def main(args: Args) -> None:
+    """Measure and print the table."""
+    load = os.getloadavg()[0]
+    rollout = stored_rollout(max(args.frames, 2 * args.pair_length))
+    ours, fast_fps = bench_ours(args, rollout)
+    slow, gym_fps = bench_slow_paths(args, rollout)
+    rows = [*ours, *slow, ("fast path / gymnasium, frames/s", f"{fast_fps / gym_fps:.1f}x", "")]
+    rows.append(("load average (1 min) before / after", f"{load:.1f} / {os.getloadavg()[0]:.1f}", ""))
+    print_table(rows)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

@@ -1,0 +1,101 @@
+"""`rune render RUN_DIR --query ID --out clip.mp4`: one stored query (or segment) to a video file."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import cast
+
+from rune.render.backend import RenderError
+from rune.render.clips import ClipFormat, EncodeError, encode_frames, render_pair_clip, write_atomic
+from rune.render.frames import SegmentRenderer
+
+SUFFIX_FORMATS: dict[str, ClipFormat] = {".mp4": "mp4", ".gif": "gif"}
+"""Output file suffixes and the clip format each one writes."""
+
+
+class UsageError(ValueError):
+    """Arguments that cannot work together or point nowhere useful."""
+
+
+def render_main(
+    run_dir: Path,
+    out: Path,
+    query: int | None = None,
+    segment: int | None = None,
+    *,
+    width: int = 224,
+    height: int = 224,
+    camera: str | None = None,
+    fps: float = 20,
+    quality: bool = False,
+    backend: str | None = None,
+) -> int:
+    """Write a query's side-by-side clip (or one segment's clip) to `out`; returns the exit status.
+
+    Bad input is reported as one line on stderr with a non-zero status, never a traceback.
+    """
+    from rune.store import StoreError
+
+    try:
+        fmt = _check_paths(Path(run_dir), Path(out), query, segment)
+        clip = _render(Path(run_dir), query, segment, width, height, camera, fps, fmt, quality, backend)
+        write_atomic(Path(out), clip)
+    except (UsageError, StoreError, RenderError, EncodeError, ValueError) as error:
+        print(f"rune render: error: {error}", file=sys.stderr)
+        return 2 if isinstance(error, UsageError) else 1
+    except OSError as error:
+        print(f"rune render: error: cannot write {out}: {error.strerror or error}", file=sys.stderr)
+        return 1
+    what = f"query {query}" if query is not None else f"segment {segment}"
+    print(f"wrote {what} to {out}")
+    return 0
+
+
+def _check_paths(run_dir: Path, out: Path, query: int | None, segment: int | None) -> ClipFormat:
+    """Refuse bad arguments before any rendering; returns the clip format named by `out`."""
+    if (query is None) == (segment is None):
+        raise UsageError("give exactly one of --query ID or --segment ID")
+    if not run_dir.is_dir():
+        raise UsageError(f"no run directory at {run_dir}")
+    fmt = SUFFIX_FORMATS.get(out.suffix.lower())
+    if fmt is None:
+        raise UsageError(f"cannot tell the video format of {out}: name it .mp4 or .gif")
+    parent = out.parent if str(out.parent) else Path(".")
+    if out.is_dir():
+        raise UsageError(f"{out} is a directory: name a file such as {out / 'clip.mp4'}")
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise UsageError(f"cannot write {out}: {parent} is not a writable directory")
+    return fmt
+
+
+def _render(
+    run_dir: Path,
+    query: int | None,
+    segment: int | None,
+    width: int,
+    height: int,
+    camera: str | None,
+    fps: float,
+    fmt: ClipFormat,
+    quality: bool,
+    backend: str | None,
+) -> bytes:
+    """The clip's bytes, read from the run's store and rendered."""
+    from rune.store import Store
+
+    with Store.open(run_dir, create=False) as store:
+        if query is not None:
+            asked = store.get_query(query)
+            segments = [store.get_segment(asked.segment0_id), store.get_segment(asked.segment1_id)]
+        else:
+            segments = [store.get_segment(cast(int, segment))]
+    task = segments[0].task_state.task
+    # One render thread: a second one would take as long to open as this one clip takes to render.
+    with SegmentRenderer(
+        task, width, height, camera, quality=quality, backend=backend, threads=1
+    ) as renderer:
+        if len(segments) == 2:
+            return render_pair_clip(renderer, segments[0], segments[1], fps, fmt)
+        return encode_frames(renderer.render_segment(segments[0]), fps, fmt)
