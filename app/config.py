@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Annotated
 
 import tyro
 
@@ -17,7 +18,7 @@ class ServeConfig:
     """Address to listen on; keep 127.0.0.1 unless others on your network should reach it."""
     port: int = 8080
     """Port to listen on (0 picks a free one)."""
-    train: tyro.conf.OmitArgPrefixes[TrainConfig] = dataclasses.field(
+    train: Annotated[TrainConfig, tyro.conf.arg(name="", prefix_name=False)] = dataclasses.field(
         default_factory=lambda: TrainConfig(feedback=500, teacher="human")
     )
     """The run the app trains (default: door-close-v3, RUNE, 500 labels, people as the teacher)."""

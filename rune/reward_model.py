@@ -24,9 +24,9 @@ from torch import nn
 from rune.types import Segment
 
 PREDICT_CHUNK = 4096
-"""Steps per batched forward pass in `predict`: enough rows to keep the matrix kernels busy, few
-enough that the activations (members x chunk x hidden floats, 12 MiB) stay in cache (see
-bench/bench_relabel.py)."""
+"""Steps per forward pass in `predict` and `preference_probs`. On 2 CPU cores 1024 to 4096 run
+within 2% of each other, 16384 is 13% and 65536 23% slower (bench/bench_relabel.py): the
+activations, members x chunk x hidden floats (12 MiB here), should stay in cache."""
 
 
 def _check(name: str, array: np.ndarray, ndim: int, like: np.ndarray | None = None) -> None:

@@ -291,6 +291,8 @@ class RunTrainer(Protocol):
 
     def load_checkpoint(self) -> None: ...
 
+    def save_checkpoint(self) -> None: ...
+
     def run(self, progress_bar: bool) -> None: ...
 
 
@@ -369,6 +371,8 @@ def run_training(
             trainer = TRAINERS[config.algo](config, store, run_id, labeller_factory(config, store, run_id))
             if config.resume:
                 trainer.load_checkpoint()
+            else:
+                trainer.save_checkpoint()  # so that a run killed at any moment can be resumed
             trainer.run(progress_bar=config.progress)
             store.set_run_status(run_id, "finished")
         except BaseException as error:

@@ -1,0 +1,305 @@
+"""Clips ahead of the labellers: background threads render queried segment pairs into the clip cache.
+
+The worker follows one run at a time. It keeps every query that a tab holds without a clip, and
+the next `prerender` pending ones in the order `Store.claim_next` hands them out, rendered in the
+cache, so that after a choice the next pair is already there. Rendering (EGL; each render thread
+opens and uses its own renderers) and encoding never run in a UI callback.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import dataclasses
+import html
+import logging
+import queue
+import threading
+from collections.abc import Callable
+from concurrent.futures import Future
+
+import numpy as np
+
+from app.runs import ActiveRun
+from rune.render import MIME_TYPES, ClipCache, SegmentRenderer, clip_format, encode_pair
+from rune.store import Store, StoreError
+from rune.types import Query, Segment
+
+log = logging.getLogger(__name__)
+
+POLL_SECONDS = 0.1
+"""How often the worker looks for new queries when nobody wakes it."""
+
+CLIP_DIR = "clips"
+"""The clip cache's folder inside a run directory."""
+
+
+class OpenQueries:
+    """A run's unanswered queries that may still be shown, in claim order (session, score, id).
+
+    Queries are found by id: ids count up from 1 and queries are never deleted, so probing the
+    id after the last one seen finds the new ones with the store's public reads. A pending query
+    of a session older than the latest is dropped: the trainer closes a session before it opens
+    the next, and a closed session's queries are never handed out again.
+    """
+
+    def __init__(self, store: Store, run_id: str) -> None:
+        self.store, self.run_id = store, run_id
+        self._next_id = 1
+        self._open: dict[int, Query] = {}
+
+    def refresh(self) -> list[Query]:
+        """Pick up new queries, drop answered and stale ones; the rest in claim order."""
+        while True:
+            try:
+                query = self.store.get_query(self._next_id)
+            except StoreError:
+                break
+            self._next_id += 1
+            if query.run_id == self.run_id and query.status != "answered":
+                self._open[query.id] = query
+        latest = self.store.last_session(self.run_id)
+        for query_id in list(self._open):
+            query = self.store.get_query(query_id)
+            stale = query.status == "pending" and latest is not None and query.session < latest
+            if query.status == "answered" or stale:
+                del self._open[query_id]
+            else:
+                self._open[query_id] = query
+        return sorted(self._open.values(), key=lambda q: (q.session, -q.score, q.id))
+
+
+def wanted(open_queries: list[Query], have: Callable[[int], bool], prerender: int) -> list[Query]:
+    """What to render next: leased queries without a clip, then the first `prerender` pending ones."""
+    leased = [q for q in open_queries if q.status == "leased" and not have(q.id)]
+    pending = [q for q in open_queries if q.status == "pending"][:prerender]
+    return leased + [q for q in pending if not have(q.id)]
+
+
+@dataclasses.dataclass(frozen=True)
+class ClipTarget:
+    """The run the worker renders for."""
+
+    store: Store
+    """The run's store."""
+    run_id: str
+    """The run."""
+    task: str
+    """Its MetaWorld task (picks the renderer)."""
+    cache: ClipCache
+    """Where its clips go."""
+
+
+RENDER_THREADS = 2
+"""Segments rendered at once. The software rasteriser renders in the calling thread, so two
+threads put the two segments of a pair on two cores: the first pair of a session is ready in
+about the time of one segment. The trainer waits for labels meanwhile, so the cores are free."""
+
+
+class _RenderThread:
+    """A thread with its own off-screen renderers, one per task: a GL context belongs to a thread."""
+
+    def __init__(self, width: int, height: int, name: str) -> None:
+        self.width, self.height = width, height
+        self._jobs: queue.SimpleQueue[tuple[str, Segment | None, Future[np.ndarray | None]] | None] = (
+            queue.SimpleQueue()
+        )
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, task: str, segment: Segment | None) -> Future[np.ndarray | None]:
+        """Render `segment` ((H, h, w, 3) uint8); None only opens the task's renderer."""
+        future: Future[np.ndarray | None] = Future()
+        self._jobs.put((task, segment, future))
+        return future
+
+    def stop(self, timeout: float) -> None:
+        """Close the renderers and end the thread."""
+        self._jobs.put(None)
+        self._thread.join(timeout)
+
+    def _run(self) -> None:
+        with contextlib.ExitStack() as stack:
+            renderers: dict[str, SegmentRenderer] = {}
+            while (job := self._jobs.get()) is not None:
+                task, segment, future = job
+                try:
+                    if task not in renderers:
+                        renderers[task] = stack.enter_context(SegmentRenderer(task, self.width, self.height))
+                    future.set_result(None if segment is None else renderers[task].render_segment(segment))
+                except Exception as error:
+                    future.set_exception(error)
+
+
+class ClipWorker:
+    """Pending queries' clips into the cache before anyone claims them, in background threads.
+
+    A dispatcher thread picks the next query, has its two segments rendered at once by the
+    render threads, encodes the pair and stores it; `on_ready(query_id)` then runs in it.
+    """
+
+    def __init__(
+        self,
+        width: int,
+        height: int,
+        prerender: int,
+        on_ready: Callable[[int], None] = lambda query_id: None,
+        fps: int = 20,
+        threads: int = RENDER_THREADS,
+    ) -> None:
+        """Render `width` x `height` per segment, keeping `prerender` pending pairs ready."""
+        self.width, self.height, self.prerender, self.fps, self.threads = (
+            width,
+            height,
+            prerender,
+            fps,
+            threads,
+        )
+        self.on_ready = on_ready
+        self.broken: str | None = None
+        """Why no clip can be rendered at all (no GL here), or None."""
+        self._target: ClipTarget | None = None
+        self._feed: OpenQueries | None = None
+        self._failed: dict[int, str] = {}
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rune-clips", daemon=True)
+
+    def follow(self, run: ActiveRun | None) -> None:
+        """Render for this run from now on (its clips go to `run_dir/clips`); None: render nothing."""
+        target = None
+        if run is not None:
+            target = ClipTarget(run.store, run.run_id, run.config.task, ClipCache(run.run_dir / CLIP_DIR))
+        with self._lock:
+            self._target, self._failed = target, {}
+        self.wake()
+
+    def start(self) -> None:
+        """Start the threads."""
+        self._thread.start()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Finish the clip in hand and end the threads."""
+        self._stopping.set()
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+
+    def wake(self) -> None:
+        """Look for work now (a query was claimed, answered or asked)."""
+        self._wake.set()
+
+    def clip(self, query_id: int) -> bytes | None:
+        """The query's rendered clip (MP4, or GIF if ffmpeg could not write H.264), or None."""
+        target = self._target
+        return None if target is None else target.cache.get(query_id)
+
+    def failure(self, query_id: int) -> str | None:
+        """Why the query's clip could not be rendered (that pair, or every pair), or None."""
+        return self._failed.get(query_id) or self.broken
+
+    # The dispatcher thread.
+
+    def _run(self) -> None:
+        renderers = [_RenderThread(self.width, self.height, f"rune-render-{i}") for i in range(self.threads)]
+        opened: set[str] = set()
+        try:
+            while not self._stopping.is_set():
+                target = self._target
+                if target is not None and target.task not in opened:
+                    # Opened as soon as a run is followed: the first pair of a session then costs
+                    # only its own frames, not the renderers' start-up too.
+                    self._open(renderers, target.task)
+                    opened.add(target.task)
+                job = None if target is None or self.broken else self._next_job(target)
+                if target is None or job is None:
+                    self._wake.wait(POLL_SECONDS)
+                    self._wake.clear()
+                    continue
+                self._render(target, job, renderers)
+        finally:
+            for renderer in renderers:
+                renderer.stop(timeout=5.0)
+
+    def _open(self, renderers: list[_RenderThread], task: str) -> None:
+        try:
+            for future in [renderer.submit(task, None) for renderer in renderers]:
+                future.result()
+        except Exception as error:  # no GL here: every pair says why instead of waiting forever
+            self.broken = f"clips cannot be rendered here: {error}"
+            log.error("%s", self.broken)
+        else:
+            self.broken = None
+
+    def _next_job(self, target: ClipTarget) -> Query | None:
+        try:
+            open_queries = self._open_queries(target).refresh()
+        except StoreError as error:
+            log.warning("clip worker cannot read the store: %s", error)
+            return None
+
+        def done(query_id: int) -> bool:
+            return query_id in self._failed or query_id in target.cache
+
+        todo = wanted(open_queries, done, self.prerender)
+        return todo[0] if todo else None
+
+    def _open_queries(self, target: ClipTarget) -> OpenQueries:
+        if self._feed is None or self._feed.store is not target.store or self._feed.run_id != target.run_id:
+            self._feed = OpenQueries(target.store, target.run_id)
+        return self._feed
+
+    def _render(self, target: ClipTarget, query: Query, renderers: list[_RenderThread]) -> None:
+        try:
+            segments = [target.store.get_segment(i) for i in (query.segment0_id, query.segment1_id)]
+            jobs = [renderers[k % len(renderers)].submit(target.task, s) for k, s in enumerate(segments)]
+            left, right = (job.result() for job in jobs)
+            assert left is not None and right is not None
+            clip = encode_pair(left, right, fps=self.fps)
+        except Exception as error:  # one bad segment must not stop the clips of every other query
+            log.exception("cannot render query %d", query.id)
+            self._failed[query.id] = f"{type(error).__name__}: {error}"
+        else:
+            target.cache.put(query.id, clip)
+        self.on_ready(query.id)
+
+
+SPEEDS = {"0.5x": 0.5, "1x": 1.0, "2x": 2.0}
+"""Playback speeds offered, by button label."""
+
+
+def clip_html(query_id: int, clip: bytes, speed: float, nonce: int) -> str:
+    """A pair's clip inline as a data URI: a looping, muted, autoplaying `<video>` at `speed`.
+
+    Viser inserts the HTML as `innerHTML`, where `<script>` never runs but inline event handlers
+    do: `onloadedmetadata` sets the playback rate. A new `nonce` makes new HTML, so the browser
+    builds a new element and the clip restarts (replay). A GIF (the renderer's fallback when
+    ffmpeg cannot write H.264) shows as an image, at its own speed.
+    """
+    fmt = clip_format(clip) or "mp4"
+    source = f"data:{MIME_TYPES[fmt]};base64,{base64.b64encode(clip).decode('ascii')}"
+    style = "width:100%;display:block;border-radius:6px;background:#111"
+    if fmt == "gif":
+        media, speed_note = f'<img class="rune-clip" src="{source}" alt="the pair" style="{style}">', ""
+    else:
+        media = (
+            f'<video class="rune-clip" src="{source}" autoplay loop muted playsinline disablepictureinpicture'
+            f' onloadedmetadata="this.playbackRate={speed:g}" style="{style}"></video>'
+        )
+        speed_note = f"playing at {speed:g}x"
+    note_style = "text-align:center;color:#868e96;font-size:0.85em;margin-top:2px"
+    return (
+        f'<div class="rune-pair" data-query-id="{query_id}" data-nonce="{nonce}">{media}'
+        f'<div style="{note_style}">{speed_note}</div></div>'
+    )
+
+
+def notice_html(text: str, query_id: int | None = None) -> str:
+    """The clip area with a message instead of a clip (rendering, nothing to label, ...)."""
+    data = "" if query_id is None else f' data-query-id="{query_id}"'
+    return (
+        f'<div class="rune-notice"{data} style="aspect-ratio:2/1;display:flex;align-items:center;'
+        "justify-content:center;text-align:center;padding:0 2em;border-radius:6px;background:#f1f3f5;"
+        f'color:#495057;font-size:1.05em">{html.escape(text)}</div>'
+    )

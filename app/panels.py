@@ -1,0 +1,174 @@
+"""A tab's side panel: what the learning is doing (Progress) and what to do about it (Run)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import viser
+import viser.uplot
+
+from app.runs import METHODS, FormError, new_run_config
+from app.stats import Curve, RunSnapshot, percent
+from rune.store import StoreError
+
+if TYPE_CHECKING:
+    from app.server import App, TrainerStatus
+
+PLOT_ASPECT = 2.0
+
+
+def _plot(
+    gui: viser.GuiApi, title: str, label: str, color: str, y_range: tuple[float, float] | None
+) -> viser.GuiUplotHandle:
+    y_scale: viser.uplot.Scale = {"auto": True} if y_range is None else {"range": y_range}
+    # uPlot draws nothing after an update if it was created without points: start with a gap.
+    return gui.add_uplot(
+        (np.zeros(1), np.full(1, np.nan)),
+        (viser.uplot.Series(label="env step"), viser.uplot.Series(label=label, stroke=color, width=2)),
+        title=title,
+        scales={"x": {"time": False}, "y": y_scale},
+        aspect=PLOT_ASPECT,
+    )
+
+
+def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) -> str:
+    """The progress summary as markdown; agreement only for an annotator who has answered."""
+    if not snapshot.exists:
+        return "**Trainer:** starting the run…"
+    lines = [
+        f"**Trainer:** {snapshot.phase or 'starting'} ({snapshot.status})",
+        f"**Environment steps:** {snapshot.env_step:,} / {snapshot.total_steps:,}",
+        f"**Labels:** {snapshot.labels_used} / {snapshot.budget} in the run",
+    ]
+    if snapshot.session is not None:
+        lines.append(
+            f"**Feedback session {snapshot.session}:** {snapshot.session_answered} answered, "
+            f"{snapshot.session_waiting} waiting"
+        )
+    if annotator is not None:
+        you = f"**{annotator}:** {labelled} labels in this tab"
+        agreement = snapshot.agreement.get(annotator)
+        if labelled and agreement is not None and agreement.rate is not None:
+            rate, decided = percent(agreement.rate), agreement.decided
+            you += f"; agrees with the true reward on {rate} of {decided} clear choices"
+        lines.append(you)
+    if len(snapshot.reward_accuracy):
+        lines.append(f"**Reward model accuracy:** {percent(snapshot.reward_accuracy.last)} on the labels")
+    if len(snapshot.success):
+        lines.append(f"**Success rate:** {percent(snapshot.success.last)} at the last evaluation")
+    return "  \n".join(lines)
+
+
+class ProgressView:
+    """The Progress tab: summary, label budget, and the learning curves."""
+
+    def __init__(self, gui: viser.GuiApi) -> None:
+        self._summary = gui.add_markdown("")
+        self._budget = gui.add_progress_bar(0.0, color="teal")
+        self._next = gui.add_markdown("")
+        self._plots = {
+            "success": _plot(gui, "Success rate (evaluation)", "success", "#2f9e44", (0.0, 1.0)),
+            "returns": _plot(gui, "Return (evaluation)", "return", "#1971c2", None),
+            "reward_accuracy": _plot(gui, "Reward model accuracy", "accuracy", "#e8590c", (0.0, 1.0)),
+        }
+        self._lengths = dict.fromkeys(self._plots, 0)
+
+    def render(self, snapshot: RunSnapshot, annotator: str | None, labelled: int) -> None:
+        """Show `snapshot`; plots are sent again only when they have new points."""
+        self._summary.content = summary_text(snapshot, annotator, labelled)
+        budget = 100.0 * snapshot.labels_used / snapshot.budget if snapshot.budget else 0.0
+        self._budget.value = budget  # type: ignore[misc]  # viser's setter is typed wider than its getter
+        upcoming = snapshot.next_pairs if snapshot.exists and not snapshot.session_waiting else ""
+        self._next.content = f"*{upcoming}*" if upcoming else ""
+        for name, plot in self._plots.items():
+            curve: Curve = getattr(snapshot, name)
+            if len(curve) and len(curve) != self._lengths[name]:
+                self._lengths[name] = len(curve)
+                plot.data = (curve.steps, curve.values)
+
+
+class ControlsView:
+    """The Run tab: the trainer's state, pause and resume, downloads, and a new run."""
+
+    def __init__(self, client: viser.ClientHandle, app: App) -> None:
+        self.client, self.app = client, app
+        gui = client.gui
+        self._trainer = gui.add_markdown("")
+        self._resume = gui.add_button("Resume training", color="red", visible=False)
+        self._resume.on_click(lambda _: self._on_resume())
+        self._pause = gui.add_button("Pause training", color="yellow")
+        self._pause.on_click(lambda _: self._on_pause(True))
+        self._continue = gui.add_button("Continue training", color="green", visible=False)
+        self._continue.on_click(lambda _: self._on_pause(False))
+        self._message = gui.add_markdown("")
+        with gui.add_folder("Download the labels"):
+            for suffix in (".npz", ".jsonl"):
+                button = gui.add_button(f"Download {suffix[1:].upper()}", icon=viser.Icon.DOWNLOAD)
+                button.on_click(self._download_handler(suffix))
+        self._build_new_run_form(gui)
+
+    def _build_new_run_form(self, gui: viser.GuiApi) -> None:
+        base = self.app.active.config
+        with gui.add_folder("New run", expand_by_default=False):
+            self._task = gui.add_text("Task", base.task, hint="A MetaWorld v3 task, for example door-open-v3")
+            self._method = gui.add_dropdown("Method", METHODS, initial_value=base.method)
+            self._feedback = gui.add_number("Label budget", base.feedback, min=1, step=1)
+            self._beta0 = gui.add_number("beta0", base.beta0, min=0.0, step=0.001)
+            self._rho = gui.add_number("rho", base.rho, min=0.0, max=0.999999, step=1e-6)
+            gui.add_button("Start new run", color="green").on_click(lambda _: self._on_new_run())
+            self._form_message = gui.add_markdown("")
+
+    # Callbacks.
+
+    def _on_pause(self, paused: bool) -> None:
+        try:
+            self.app.set_paused(paused)
+        except StoreError as error:
+            self._message.content = f"**Cannot {'pause' if paused else 'continue'}:** {error}"
+            return
+        self._pause.visible, self._continue.visible = not paused, paused
+        self._message.content = "Paused: the trainer holds at its next check." if paused else ""
+
+    def _on_resume(self) -> None:
+        try:
+            self.app.resume_training()
+        except FormError as error:
+            self._message.content = f"**Cannot resume:** {error}"
+            return
+        self._resume.visible = False
+        self._message.content = "Resuming from the last checkpoint…"
+
+    def _download_handler(self, suffix: str) -> Callable[[Any], None]:
+        return lambda _: self._on_download(suffix)
+
+    def _on_download(self, suffix: str) -> None:
+        self._message.content = f"Preparing the {suffix[1:].upper()} file…"
+        self.app.export(self.client, suffix, self._report)
+
+    def _report(self, message: str) -> None:
+        self._message.content = message
+
+    def _on_new_run(self) -> None:
+        try:
+            config = new_run_config(
+                self.app.active.config, self._task.value, self._method.value, self._feedback.value,
+                self._beta0.value, self._rho.value,
+            )  # fmt: skip
+        except FormError as error:
+            self._form_message.content = f"**Not started:** {error}"
+            return
+        self.app.start_new_run(config)
+        self._form_message.content = f"Starting **{config.resolved_run_dir().name}**…"
+
+    # The monitor's tick.
+
+    def render(self, snapshot: RunSnapshot, trainer: TrainerStatus) -> None:
+        """Show the trainer's state and offer what fits it (viser sends only what changed)."""
+        self._trainer.content = f"**Run:** `{snapshot.run_id}`  \n{trainer.text}"
+        self._resume.visible = trainer.can_resume
+        paused = snapshot.status == "paused"
+        running = snapshot.exists and snapshot.status in ("created", "running", "paused") and trainer.alive
+        self._pause.visible = running and not paused
+        self._continue.visible = running and paused

@@ -1,0 +1,400 @@
+"""`rune serve`: the labelling web app, with its trainer process and its clip renderer.
+
+`App` is the whole application and can be started and stopped inside a test:
+
+- the viser server, one `Tab` per browser tab, built in `on_client_connect`;
+- the run it serves (`ActiveRun`: configuration and store) and the trainer process training it,
+  started through a `TrainerLauncher` (None: the app trains nothing, e.g. in tests);
+- three threads besides viser's: the clip worker (renders pairs ahead), the monitor (reads a
+  snapshot of the run twice a second, watches the trainer process, refreshes every tab) and a
+  one-thread job queue for what a button asks but takes long (a new run, resume, an export).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import secrets
+import sys
+import tempfile
+import threading
+import webbrowser
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import viser
+
+from app.clips import ClipWorker
+from app.config import ServeConfig
+from app.labelling import LabellingView
+from app.panels import ControlsView, ProgressView
+from app.runs import ActiveRun, FormError, check_config
+from app.stats import RunSnapshot, SnapshotReader
+from app.trainer_process import (
+    SpawnedTrainer,
+    TrainerHandle,
+    TrainerLauncher,
+    config_from_stored,
+    describe_exit,
+)
+from rune.config import TrainConfig
+from rune.render import select_backend
+from rune.store import Store, StoreError, store_path
+
+log = logging.getLogger(__name__)
+
+TICK_SECONDS = 0.5
+"""How often the monitor reads the run and refreshes the tabs."""
+
+MAIN_WIDTH, SIDE_WIDTH = 780, 480
+"""Pixel widths of the labelling panel (docked left) and the progress panel (docked right)."""
+
+CHECKPOINT = "checkpoint.pt"
+"""The trainer's checkpoint file in a run directory (`rune.train.CHECKPOINT`; not imported, as
+that would load torch into the server process)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainerStatus:
+    """The trainer process as the Run panel shows it."""
+
+    text: str
+    """One or two lines of markdown."""
+    alive: bool
+    """True while a trainer may be running (also when this app does not manage one)."""
+    can_resume: bool
+    """True when it died and can be restarted from the run's last checkpoint."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Tab:
+    """One browser tab: its lease holder id and its three views."""
+
+    holder: str
+    """The tab's lease holder id in the store."""
+    labelling: LabellingView
+    """The labelling view (main panel)."""
+    progress: ProgressView
+    """The Progress tab of the side panel."""
+    controls: ControlsView
+    """The Run tab of the side panel."""
+
+    def refresh(self, snapshot: RunSnapshot, trainer: TrainerStatus) -> None:
+        """Bring every view up to date."""
+        self.labelling.refresh(snapshot)
+        self.progress.render(snapshot, self.labelling.annotator, self.labelling.labelled)
+        self.controls.render(snapshot, trainer)
+
+
+class App:
+    """The labelling app: viser server, per-tab views, clip worker, trainer process, monitor."""
+
+    def __init__(self, config: ServeConfig, launcher: TrainerLauncher | None = SpawnedTrainer) -> None:
+        """Prepare the app for `config` (its `train.run_dir` set); `start` starts it."""
+        self.config = config
+        self._launcher = launcher
+        self.clips = ClipWorker(config.clip_width, config.clip_height, config.prerender, self._clip_ready)
+        self.server: viser.ViserServer | None = None
+        self.snapshot = RunSnapshot(config.train.resolved_run_dir().name, exists=False)
+        """The run as the monitor last read it."""
+        self._tabs: dict[int, Tab] = {}
+        self._stores: list[Store] = []
+        self._lock = threading.RLock()
+        self._stopping = threading.Event()
+        self._jobs = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rune-jobs")
+        self._monitor = threading.Thread(target=self._monitor_loop, name="rune-monitor", daemon=True)
+        self._trainer: TrainerHandle | None = None
+        self._exit_seen = False
+        self._busy: str | None = None
+        self._problem: str | None = None
+
+    # Life cycle.
+
+    def start(self) -> None:
+        """Open the run's store, start the trainer, the clip worker, the monitor and the server."""
+        self._open(self.config.train)
+        self._start_trainer(self.config.train)
+        self.server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)
+        self.server.gui.set_panel_label("RUNE labelling")
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+        self.clips.start()
+        self._monitor.start()
+
+    @property
+    def url(self) -> str:
+        """Where the app listens."""
+        assert self.server is not None, "start the app first"
+        return f"http://{self.server.get_host()}:{self.server.get_port()}"
+
+    def wait(self) -> None:
+        """Block until `stop` (or Ctrl-C, as KeyboardInterrupt)."""
+        while not self._stopping.wait(1.0):
+            pass
+
+    def stop(self) -> None:
+        """Return every tab's lease, stop the threads, the trainer and the server, close the stores."""
+        self._stopping.set()
+        if self._monitor.is_alive():
+            self._monitor.join()
+        self.clips.stop()
+        self._jobs.shutdown(wait=True, cancel_futures=True)
+        with self._lock:
+            tabs, self._tabs = list(self._tabs.values()), {}
+        for tab in tabs:
+            tab.labelling.close()
+        if self.server is not None:
+            self.server.stop()
+        if self._trainer is not None:
+            self._trainer.stop()  # the monitor has stopped: this exit is not recorded as a death
+        for store in self._stores:
+            store.close()
+
+    # The run and its trainer.
+
+    @property
+    def active(self) -> ActiveRun:
+        """The run the app serves now."""
+        return self._active
+
+    def _open(self, config: TrainConfig) -> None:
+        store = Store.open(config.resolved_run_dir())
+        run = ActiveRun(config, store)
+        with self._lock:
+            self._stores.append(store)
+            self._active, self._reader = run, SnapshotReader(store, run.run_id)
+        self.clips.follow(run if run.human else None)
+
+    def _start_trainer(self, config: TrainConfig) -> None:
+        if self._launcher is None:
+            return
+        trainer = self._launcher(config)
+        with self._lock:
+            self._trainer, self._exit_seen, self._problem = trainer, False, None
+
+    def trainer_status(self) -> TrainerStatus:
+        """The trainer process's state, for the Run panel."""
+        with self._lock:
+            trainer, busy, problem = self._trainer, self._busy, self._problem
+        if busy is not None:
+            return TrainerStatus(busy, alive=True, can_resume=False)
+        if problem is not None:  # the previous run's trainer was stopped: offer to resume it
+            return TrainerStatus(problem, alive=False, can_resume=True)
+        if self._launcher is None or trainer is None:
+            return TrainerStatus("The trainer runs outside this app.", alive=True, can_resume=False)
+        code = trainer.exitcode
+        if code is None:
+            return TrainerStatus("**Trainer process:** running.", alive=True, can_resume=False)
+        if code == 0:
+            return TrainerStatus("**Trainer process:** finished.", alive=False, can_resume=False)
+        error = self.snapshot.last_error or "no error was recorded"
+        text = f"**The trainer process stopped:** it {describe_exit(code)}.  \n`{error}`  \nNo label is lost."
+        return TrainerStatus(text, alive=False, can_resume=True)
+
+    def set_paused(self, paused: bool) -> None:
+        """Ask the trainer to hold (it checks every few dozen steps), or to go on."""
+        self.active.store.set_run_status(self.active.run_id, "paused" if paused else "running")
+
+    def resume_training(self) -> None:
+        """Restart a dead trainer from the run's last checkpoint (in the job thread).
+
+        Raises:
+            FormError: The trainer still runs, or the run has no checkpoint to resume from.
+        """
+        run = self.active
+        if self._trainer is not None and self._trainer.exitcode is None:
+            raise FormError("the trainer is still running")
+        if not (run.run_dir / CHECKPOINT).exists():
+            raise FormError(
+                "the trainer stopped before its first checkpoint, so nothing can be resumed: start a new run"
+            )
+        self._jobs.submit(self._start_trainer, dataclasses.replace(run.config, resume=True))
+
+    def start_new_run(self, config: TrainConfig) -> None:
+        """Stop the trainer and start `config` in its own run directory (in the job thread)."""
+        self._jobs.submit(self._switch_run, config)
+
+    def _switch_run(self, config: TrainConfig) -> None:
+        name = config.resolved_run_dir().name
+        with self._lock:
+            self._busy, old, trainer = f"Starting the run `{name}`…", self.active, self._trainer
+            self._exit_seen = True  # stopped on purpose: not a death to record
+        try:
+            if trainer is not None:
+                trainer.stop()
+            run = old.store.get_run(old.run_id)
+            if run is not None and run.status == "running":  # stopped here: `--resume` continues it
+                old.store.set_run_status(old.run_id, "paused")
+            self._open(config)
+            self._start_trainer(config)
+        except Exception as error:
+            log.exception("cannot start the run %s", name)
+            self._problem = f"**Could not start `{name}`:** {error}"
+        finally:
+            with self._lock:
+                self._busy = None
+
+    def export(self, client: viser.ClientHandle, suffix: str, report: Callable[[str], None]) -> None:
+        """Send the run's labelled pairs to `client` as a `suffix` file (in the job thread)."""
+        self._jobs.submit(self._export, self.active, client, suffix, report)
+
+    @staticmethod
+    def _export(
+        run: ActiveRun, client: viser.ClientHandle, suffix: str, report: Callable[[str], None]
+    ) -> None:
+        from rune.dataset import DatasetError, export_dataset
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / f"{run.run_id}{suffix}"
+            try:
+                count = export_dataset(run.run_dir, path, run.run_id)
+            except (DatasetError, StoreError) as error:
+                report(f"**No download:** {error}")
+                return
+            client.send_file_download(path.name, path.read_bytes(), save_immediately=True)
+        report(f"Downloaded `{path.name}`: {count} answered pairs.")
+
+    # Tabs.
+
+    def _connect(self, client: viser.ClientHandle) -> None:
+        gui = client.gui
+        gui.configure_theme(control_width="large", show_share_button=False)
+        gui.main_panel.dock_left()
+        gui.main_panel.set_width(MAIN_WIDTH)
+        holder = f"tab-{client.client_id}-{secrets.token_hex(4)}"
+        labelling = LabellingView(client, self, holder)
+        panel = gui.add_panel()
+        with panel.add_tab("Progress", viser.Icon.CHART_LINE):
+            progress = ProgressView(gui)
+        with panel.add_tab("Run", viser.Icon.SETTINGS):
+            controls = ControlsView(client, self)
+        panel.dock_right()
+        panel.set_width(SIDE_WIDTH)
+        tab = Tab(holder, labelling, progress, controls)
+        with self._lock:
+            self._tabs[client.client_id] = tab
+        tab.refresh(self.snapshot, self.trainer_status())
+        # Reading localStorage waits for the browser's answer: not in this callback.
+        threading.Thread(target=labelling.prefill_name, name="rune-prefill", daemon=True).start()
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            tab = self._tabs.pop(client.client_id, None)
+        if tab is not None:
+            tab.labelling.close()
+
+    def _clip_ready(self, query_id: int) -> None:
+        with self._lock:
+            tabs = list(self._tabs.values())
+        for tab in tabs:
+            tab.labelling.clip_ready(query_id)
+
+    # The monitor.
+
+    def _monitor_loop(self) -> None:
+        while not self._stopping.wait(TICK_SECONDS):
+            try:
+                self.tick()
+            except Exception:  # the monitor must outlive any one bad read
+                log.exception("monitor tick failed")
+
+    def tick(self) -> None:
+        """Read the run, watch the trainer, refresh every tab."""
+        with self._lock:
+            run, reader = self.active, self._reader
+        try:
+            self.snapshot = reader.read()
+        except StoreError as error:
+            log.warning("cannot read the store: %s", error)
+            return
+        self._watch_trainer(run)
+        trainer = self.trainer_status()
+        connected = self.server.get_clients() if self.server is not None else {}
+        with self._lock:
+            tabs = [tab for client_id, tab in self._tabs.items() if client_id in connected]
+        for tab in tabs:
+            try:
+                tab.refresh(self.snapshot, trainer)
+            except Exception:  # one tab's trouble must not stop the others' updates
+                log.exception("refresh of %s failed", tab.holder)
+
+    def _watch_trainer(self, run: ActiveRun) -> None:
+        """Record the exit of a trainer that died without a word, so the store tells the truth."""
+        with self._lock:
+            trainer, seen = self._trainer, self._exit_seen
+        if trainer is None or seen or (code := trainer.exitcode) is None:
+            return
+        with self._lock:
+            self._exit_seen = True
+        stored = run.store.get_run(run.run_id)
+        if code != 0 and stored is not None and stored.status not in ("failed", "finished"):
+            run.store.set_error(
+                run.run_id, f"the trainer process {describe_exit(code)} without reporting an error"
+            )
+        log.info("the trainer process %s", describe_exit(code))
+
+
+def prepare(config: ServeConfig) -> ServeConfig:
+    """Check `rune serve`'s options and settle the run: a new one, or the stored one to resume.
+
+    Raises:
+        FormError: Bad options, a run directory already in use without `--resume`, or nothing to
+            resume.
+    """
+    if not 0 <= config.port <= 65535:
+        raise FormError(f"--port must lie in 0..65535, got {config.port}")
+    train = config.train
+    run_dir = train.resolved_run_dir()
+    stored = None
+    if store_path(run_dir).exists():
+        with Store.open(run_dir, create=False) as store:
+            stored = store.get_run(run_dir.name)
+    if train.resume:
+        if stored is None:
+            raise FormError(f"nothing to resume in {run_dir}: start it without --resume")
+        if not (run_dir / CHECKPOINT).exists():
+            raise FormError(
+                f"{run_dir} holds a run that stopped before its first checkpoint, so it cannot be resumed:"
+                " remove the directory to start over, or pass another --run-dir"
+            )
+        train = config_from_stored(stored.config, run_dir)
+    elif stored is not None:
+        raise FormError(
+            f"{run_dir} already holds a run: add --resume to continue it, or pass another --run-dir"
+        )
+    check_config(train)
+    return dataclasses.replace(
+        config, train=dataclasses.replace(train, run_dir=run_dir, resume=config.train.resume)
+    )
+
+
+def serve_main(config: ServeConfig) -> int:
+    """`rune serve`: run the app until Ctrl-C; 2 with a one-line message on bad options."""
+    # MuJoCo fixes its GL backend at its first import, and checking the task imports MetaWorld.
+    select_backend()
+    logging.basicConfig(level=logging.WARNING, format="rune serve: %(message)s")
+    logging.getLogger("app").setLevel(logging.INFO)
+    try:
+        config = prepare(config)
+    except (FormError, StoreError) as error:
+        print(f"rune serve: {error}", file=sys.stderr)
+        return 2
+    app = App(config)
+    try:
+        app.start()
+        run = app.active
+        teacher = "people in the browser" if run.human else f"the scripted teacher {run.config.teacher!r}"
+        print(f"rune serve: {app.url}  (run {run.run_id} in {run.run_dir}, labelled by {teacher})")
+        print("rune serve: Ctrl-C stops the app and its trainer; --resume continues the run later")
+        if config.open_browser:
+            webbrowser.open(app.url)
+        app.wait()
+    except KeyboardInterrupt:
+        print("rune serve: stopping; continue this run with --resume", file=sys.stderr)
+    except (StoreError, OSError) as error:
+        print(f"rune serve: {error}", file=sys.stderr)
+        return 1
+    finally:
+        app.stop()
+    return 0

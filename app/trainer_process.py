@@ -1,0 +1,111 @@
+"""The trainer in a background process: started with `spawn`, watched, stopped, resumed.
+
+The server process never trains: it starts `rune.train.run_training` in a child process (a fresh
+interpreter, so no UI thread, lock or EGL context is inherited) and watches it. The child records
+its own errors in the store; if it dies without a word (killed, out of memory, a crash in native
+code) the app records the exit for it, so the store always tells the truth about the run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import signal
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, Protocol
+
+from rune.config import TrainConfig
+
+
+class TrainerHandle(Protocol):
+    """A running (or finished) trainer."""
+
+    @property
+    def exitcode(self) -> int | None:
+        """None while it runs; its exit status once it has ended (negative: killed by that signal)."""
+        ...
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """End it now (SIGTERM, then SIGKILL after `timeout`); returns once it is gone."""
+        ...
+
+
+TrainerLauncher = Callable[[TrainConfig], TrainerHandle]
+"""Starts a trainer for a run configuration; `App` takes one so tests can swap it."""
+
+
+def train_in_child(config: TrainConfig) -> None:
+    """The child process's entry point: run or resume `config` to its end."""
+    # Ctrl-C in the terminal reaches the whole process group; the server decides when the
+    # trainer stops, so an interrupted `rune serve` does not mark its run failed.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from rune.render import select_backend
+
+    select_backend()  # before anything imports mujoco: a scripted teacher may render
+    from rune.train import run_training
+
+    run_training(config)
+
+
+class SpawnedTrainer:
+    """A trainer in a `multiprocessing` child started with `spawn`."""
+
+    def __init__(self, config: TrainConfig, target: Callable[[TrainConfig], None] = train_in_child) -> None:
+        """Start `target(config)` (by default `train_in_child`) in a new process."""
+        context = multiprocessing.get_context("spawn")
+        self.process = context.Process(target=target, args=(config,), name="rune-trainer", daemon=True)
+        self.process.start()
+
+    @property
+    def exitcode(self) -> int | None:
+        """None while it runs, else its exit status."""
+        return self.process.exitcode
+
+    @property
+    def pid(self) -> int | None:
+        """The child's process id."""
+        return self.process.pid
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """SIGTERM, then SIGKILL if it is still there after `timeout` seconds."""
+        if self.process.is_alive():
+            self.process.terminate()
+            self.process.join(timeout)
+        if self.process.is_alive():
+            self.process.kill()
+        self.process.join()
+
+
+def describe_exit(code: int) -> str:
+    """An exit status in words: `exited with code 1`, `was killed by SIGKILL`."""
+    if code < 0:
+        try:
+            return f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"was killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+def config_from_stored(stored: Mapping[str, Any], run_dir: Path) -> TrainConfig:
+    """Rebuild a run's `TrainConfig` from the copy its store keeps (JSON of `dataclasses.asdict`).
+
+    Resuming uses the configuration the run was started with, not whatever the command line says
+    now; fields this version does not know are ignored, missing ones take their defaults.
+    """
+    return dataclasses.replace(_rebuild(TrainConfig(), stored), run_dir=run_dir)
+
+
+def _rebuild(default: Any, stored: Mapping[str, Any]) -> Any:
+    """`default` (a dataclass instance) with the values of `stored`, nested dataclasses included."""
+    values = {}
+    for field in dataclasses.fields(default):
+        if field.name not in stored:
+            continue
+        current, value = getattr(default, field.name), stored[field.name]
+        if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
+            value = _rebuild(current, value)
+        elif isinstance(current, tuple) and isinstance(value, list):
+            value = tuple(value)  # JSON has no tuples
+        values[field.name] = value
+    return dataclasses.replace(default, **values)

@@ -1,0 +1,261 @@
+"""The labelling app in a real Chromium page (Playwright, /usr/bin/chromium, software WebGL).
+
+One app serves the whole module: a run whose store holds pairs of a real MetaWorld rollout,
+64x64 clips, and a fake trainer launcher (no training; the test decides when the trainer "dies").
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from test_app import FakeLauncher, make_run, rollout_segments, wait_until
+
+from app.config import ServeConfig
+from app.server import App
+from rune.store import Store
+
+playwright_sync = pytest.importorskip("playwright.sync_api")
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]  # WebGL stays on: viser counts a tab as connected only once its canvas has drawn
+VIEWPORT = {"width": 1280, "height": 800}
+SCREENSHOT_COPY = Path("/tmp/labelling.png")
+NAME_INPUT = "xpath=//label[text()='Your name']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
+SHOWN = "document.querySelector('.rune-pair video') !== null"
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[App, FakeLauncher]]:
+    run_dir = tmp_path_factory.mktemp("browser") / "runs" / "demo"
+    config = make_run(run_dir, rollout_segments(steps=120), queries=30)
+    with Store.open(run_dir) as store:  # a little history for the progress view to plot
+        for step, success, ret in [
+            (2000, 0.0, 41.0),
+            (4000, 0.1, 55.0),
+            (6000, 0.3, 80.0),
+            (8000, 0.2, 97.0),
+        ]:
+            store.add_metrics(
+                "demo", step, {"eval/success_rate": success, "eval/return": ret, "train/return": ret}
+            )
+        store.add_metrics("demo", 8000, {"reward/accuracy": 0.81})
+    launcher = FakeLauncher()
+    app = App(ServeConfig(port=0, train=config, clip_width=64, clip_height=64), launcher=launcher)
+    app.start()
+    yield app, launcher
+    app.stop()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    if not CHROMIUM.exists():
+        pytest.skip("needs Chromium at /usr/bin/chromium")
+    with playwright_sync.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        yield browser
+        browser.close()
+
+
+def open_tab(browser: Any, app: App, name: str | None) -> Any:
+    """A new browser context on the app; with a name, labelling started and the first pair shown."""
+    page = browser.new_context(viewport=VIEWPORT).new_page()
+    page.goto(app.url)
+    page.get_by_role("button", name="Start labelling", exact=True).wait_for(timeout=30_000)
+    if name is not None:
+        page.locator(NAME_INPUT).fill(name)
+        page.locator(NAME_INPUT).blur()
+        page.wait_for_timeout(300)  # the typed name reaches the server before the click does
+        page.get_by_role("button", name="Start labelling", exact=True).click()
+        page.wait_for_function(SHOWN, timeout=30_000)
+    return page
+
+
+def shown_query(page: Any) -> int:
+    page.wait_for_function(SHOWN, timeout=30_000)
+    return int(page.locator(".rune-pair").get_attribute("data-query-id"))
+
+
+def answer(page: Any, button: str | None = None, key: str | None = None) -> int:
+    """Answer the pair on screen by button or hotkey; returns its query id once the next one shows."""
+    query = shown_query(page)
+    page.wait_for_timeout(300)  # people look before they choose; the app ignores instant repeats
+    if button is not None:
+        page.get_by_role("button", name=button, exact=True).click()
+    else:
+        page.keyboard.press(key)
+    page.wait_for_function(
+        f"(document.querySelector('[data-query-id]') || {{dataset: {{}}}}).dataset.queryId !== '{query}'",
+        timeout=30_000,
+    )
+    return query
+
+
+def labels(app: App) -> dict[int, tuple[str, str, str]]:
+    with Store.open(app.active.run_dir) as store:
+        return {
+            lq.query.id: (lq.label.choice, lq.label.annotator, lq.label.source)
+            for lq in store.labelled_queries(app.active.run_id)
+        }
+
+
+@pytest.fixture(scope="module")
+def ada(browser: Any, served: tuple[App, FakeLauncher]) -> Iterator[Any]:
+    page = open_tab(browser, served[0], "Ada Lovelace")
+    close = page.locator(".mantine-Notification-closeButton")  # "software WebGL", from headless Chromium
+    if close.count():
+        close.first.click()
+    yield page
+    page.context.close()
+
+
+def test_the_page_connects_and_shows_a_large_clip(ada: Any, tmp_path: Path) -> None:
+    page = ada
+    assert page.get_by_text("Which robot closes the door better?").is_visible()
+    for name in ("Left is better", "Right is better", "Equally good", "Can't tell"):
+        assert page.get_by_role("button", name=name, exact=True).is_enabled()
+    width = page.evaluate("document.querySelector('.rune-pair video').getBoundingClientRect().width")
+    assert width >= 640
+    page.wait_for_function("document.querySelector('.rune-pair video').readyState >= 3", timeout=10_000)
+    page.wait_for_timeout(500)
+    shot = tmp_path / "labelling.png"
+    page.screenshot(path=str(shot))
+    shutil.copy(shot, SCREENSHOT_COPY)
+
+
+def test_labels_by_click_and_by_hotkey_are_stored_with_the_name(
+    ada: Any, served: tuple[App, FakeLauncher]
+) -> None:
+    app, _ = served
+    clicks = [
+        ("Left is better", "left"), ("Right is better", "right"), ("Equally good", "equal"),
+        ("Can't tell", "skip"), ("Left is better", "left"),
+    ]  # fmt: skip
+    keys = [("1", "left"), ("2", "right"), ("3", "equal"), ("4", "skip"), ("2", "right")]
+    answered = [(answer(ada, button=button), choice) for button, choice in clicks]
+    answered += [(answer(ada, key=key), choice) for key, choice in keys]
+    stored = labels(app)
+    assert len({q for q, _ in answered}) == 10
+    for query, choice in answered:
+        assert stored[query] == (choice, "Ada Lovelace", "human")
+    assert ada.get_by_text("disagreement on that pair").is_visible()  # said after the choice only
+
+
+def test_undo_brings_back_the_last_pair(ada: Any, served: tuple[App, FakeLauncher]) -> None:
+    app, _ = served
+    last = answer(ada, button="Right is better")
+    assert last in labels(app)
+    ada.wait_for_timeout(300)
+    ada.keyboard.press("U")
+    ada.wait_for_function(
+        f"document.querySelector('[data-query-id=\"{last}\"] video') !== null", timeout=10_000
+    )
+    assert last not in labels(app)
+    assert answer(ada, button="Equally good") == last
+    assert labels(app)[last][0] == "equal"
+
+
+def test_playback_speed_changes_the_clip_rate(ada: Any) -> None:
+    ada.get_by_role("button", name="2x", exact=True).click()
+    ada.wait_for_function("document.querySelector('.rune-pair video').playbackRate === 2", timeout=10_000)
+    ada.get_by_role("button", name="1x", exact=True).click()
+    ada.wait_for_function("document.querySelector('.rune-pair video').playbackRate === 1", timeout=10_000)
+
+
+def test_two_tabs_never_get_the_same_pair_and_a_closed_tab_returns_its_lease(
+    browser: Any, served: tuple[App, FakeLauncher], ada: Any
+) -> None:
+    app, _ = served
+    bob, cyd = open_tab(browser, app, "bob"), open_tab(browser, app, "cyd")
+    seen = {"ada": [shown_query(ada)], "bob": [shown_query(bob)], "cyd": [shown_query(cyd)]}
+    for _ in range(2):
+        answer(bob, button="Left is better")
+        answer(cyd, key="2")
+        seen["bob"].append(shown_query(bob))
+        seen["cyd"].append(shown_query(cyd))
+    everything = [q for queries in seen.values() for q in queries]
+    assert len(everything) == len(set(everything))
+    held = seen["cyd"][-1]
+    with Store.open(app.active.run_dir) as store:
+        assert store.get_query(held).status == "leased"
+        cyd.context.close()
+        wait_until(lambda: store.get_query(held).status == "pending", timeout=15)
+    bob.context.close()
+
+
+def test_a_tab_closed_in_the_middle_of_a_label_leaves_the_store_sound(
+    browser: Any, served: tuple[App, FakeLauncher], ada: Any
+) -> None:
+    app, _ = served
+    dan = open_tab(browser, app, "dan")
+    held = shown_query(dan)
+    dan.wait_for_timeout(300)
+    dan.keyboard.press("1")
+    dan.context.close()  # at once: the label may or may not have arrived
+
+    def leased() -> list[int]:
+        with Store.open(app.active.run_dir) as store:
+            queries = [store.get_query(i) for i in range(1, 31)]
+        return [q.id for q in queries if q.status == "leased"]
+
+    wait_until(lambda: leased() == [shown_query(ada)], timeout=15)  # only ada's pair is out
+    stored = labels(app)
+    assert held not in stored or stored[held][1] == "dan"
+    assert answer(ada, button="Left is better") in labels(app)  # the app carries on
+
+
+def test_the_labels_download_as_jsonl(ada: Any, served: tuple[App, FakeLauncher]) -> None:
+    ada.get_by_role("tab", name="Run").click()
+    with ada.expect_download(timeout=30_000) as download:
+        ada.get_by_role("button", name="Download JSONL", exact=True).click()
+    path = download.value.path()
+    records = [json.loads(line) for line in Path(path).read_text().splitlines()]
+    assert download.value.suggested_filename == "demo.jsonl"
+    assert {r["query_id"] for r in records} == set(labels(served[0]))
+    assert {r["annotator"] for r in records} >= {"Ada Lovelace", "bob", "cyd"}
+
+
+def test_bad_input_in_the_new_run_form_gets_a_message(ada: Any) -> None:
+    ada.get_by_role("tab", name="Run").click()
+    ada.get_by_text("New run", exact=True).click()
+    task = "xpath=//label[text()='Task']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
+    ada.locator(task).fill("door-clse-v3")
+    ada.locator(task).blur()
+    ada.wait_for_timeout(500)  # the typed value reaches the server before the click does
+    ada.get_by_role("button", name="Start new run", exact=True).click()
+    ada.get_by_text("Not started:").wait_for(timeout=10_000)
+    assert ada.get_by_text("Did you mean door-close-v3").is_visible()
+
+
+def test_a_dead_trainer_is_reported_and_resumed_from_the_page(
+    ada: Any, served: tuple[App, FakeLauncher]
+) -> None:
+    app, launcher = served
+    with Store.open(app.active.run_dir) as store:
+        store.set_error(app.active.run_id, "RuntimeError: out of patience")
+    launcher.trainers[-1].exitcode = 1
+    (app.active.run_dir / "checkpoint.pt").touch()
+    ada.get_by_role("tab", name="Run").click()
+    resume = ada.get_by_role("button", name="Resume training", exact=True)
+    resume.wait_for(timeout=10_000)
+    assert ada.get_by_text("RuntimeError: out of patience").is_visible()
+    assert ada.get_by_text("exited with code 1").is_visible()
+    resume.click()
+    wait_until(lambda: len(launcher.configs) == 2, timeout=10)
+    assert launcher.configs[-1].resume
+    start = time.monotonic()
+    ada.get_by_role("button", name="Resume training", exact=True).wait_for(state="hidden", timeout=10_000)
+    assert time.monotonic() - start < 10
