@@ -70,7 +70,7 @@ class TrainConfig:
     reward_epochs: int = 10
     """Most epochs of reward-model training per session."""
     reward_accuracy_stop: float = 0.97
-    """Stop reward training early once every member's training accuracy reaches this."""
+    """Stop reward training early once the members' mean training accuracy reaches this (B-Pref: 0.97)."""
     reward_batch_size: int = 128
     """Minibatch size of reward-model training."""
     beta0: float = 0.05
