@@ -13,11 +13,17 @@ before and after is printed with the table.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 
 from rune.render import select_backend
+
+LAUNCH_ENV = dict(os.environ)
+"""The environment before `select_backend` picks rune's Mesa settings."""
 
 select_backend()  # before gymnasium or MetaWorld import mujoco
 
@@ -46,6 +52,8 @@ class Args:
     """Runs per figure (the fastest is reported)."""
     threads: int = 2
     """Render threads of the SegmentRenderer under test."""
+    slow_paths_only: bool = False
+    """Measure only the slow paths and print them as JSON (the benchmark runs this in a child)."""
 
 
 def stored_rollout(steps: int, seed: int = 0) -> Segment:
@@ -80,6 +88,10 @@ def window(segment: Segment, start: int, stop: int) -> Segment:
         physics=segment.physics[cut],
         start=segment.start + start,
     )
+
+
+Row = tuple[str, str, str]
+"""A table row: what was measured, its wall-clock figure, its CPU figure."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,9 +154,6 @@ def gymnasium_render(frames: int, repeats: int) -> Timing:
     return min(timings[1:], key=lambda timing: timing.wall)
 
 
-Row = tuple[str, str, str]
-
-
 def bench_ours(args: Args, rollout: Segment) -> tuple[list[Row], float]:
     """Rows for our renderer and encoder; also our fast-path frames per second."""
     n = args.pair_length
@@ -188,19 +197,34 @@ def bench_ours(args: Args, rollout: Segment) -> tuple[list[Row], float]:
     return rows, args.frames / fast.wall
 
 
-def bench_slow_paths(args: Args, rollout: Segment) -> tuple[list[Row], float]:
-    """Rows for MetaWorld's full visual quality and for gymnasium; also gymnasium's frames per second."""
+def slow_path_rows(args: Args, rollout: Segment) -> list[Row]:
+    """Rows for gymnasium's path, and ours with full quality or with Mesa's threads, in this process."""
     slow = window(rollout, 0, args.slow_frames)
+    with SegmentRenderer(TASK, SIZE, SIZE, camera=CAMERA, threads=1) as renderer:
+        mesa_threads = fastest(lambda: renderer.render_segment(window(rollout, 0, args.frames)), args.repeats)
     with SegmentRenderer(TASK, SIZE, SIZE, camera=CAMERA, quality=True, threads=1) as renderer:
         quality = fastest(lambda: renderer.render_segment(slow), args.repeats)
     reference = gymnasium_render(args.slow_frames, args.repeats)
-    rows = [
+    mesa = f"Mesa's {os.environ['LP_NUM_THREADS']} llvmpipe threads"
+    return [
+        per_frame(mesa_threads, args.frames, f"ours, fast path, 1 render thread, {mesa}"),
         per_frame(
-            quality, args.slow_frames, "ours, quality=True (shadows, reflections, skybox, MSAA), 1 thread"
+            quality, args.slow_frames, f"ours, quality=True (shadows, reflections, skybox, MSAA), {mesa}"
         ),
-        per_frame(reference, args.slow_frames, "gymnasium env.render() (MT1, rgb_array)"),
+        per_frame(reference, args.slow_frames, f"gymnasium env.render() (MT1, rgb_array), {mesa}"),
     ]
-    return rows, args.slow_frames / reference.wall
+
+
+def slow_paths_in_child(args: Args) -> list[Row]:
+    """`slow_path_rows` in a fresh process with Mesa's default threads, as gymnasium users get them.
+
+    Mesa reads LP_NUM_THREADS once per process, and rune sets it to 0 for its own render threads.
+    """
+    env = {"LP_NUM_THREADS": str(os.cpu_count() or 1), **LAUNCH_ENV}
+    command = [sys.executable, __file__, "--slow-paths-only", "--frames", str(args.frames)]
+    command += ["--slow-frames", str(args.slow_frames), "--repeats", str(args.repeats)]
+    result = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
+    return [(name, wall, cpu) for name, wall, cpu in json.loads(result.stdout.splitlines()[-1])]
 
 
 def print_table(rows: list[Row]) -> None:
@@ -213,10 +237,14 @@ def print_table(rows: list[Row]) -> None:
 
 def main(args: Args) -> None:
     """Measure and print the table."""
-    load = os.getloadavg()[0]
     rollout = stored_rollout(max(args.frames, 2 * args.pair_length))
+    if args.slow_paths_only:
+        print(json.dumps(slow_path_rows(args, rollout)))
+        return
+    load = os.getloadavg()[0]
     ours, fast_fps = bench_ours(args, rollout)
-    slow, gym_fps = bench_slow_paths(args, rollout)
+    slow = slow_paths_in_child(args)
+    gym_fps = float(slow[-1][1].split()[0])
     rows = [*ours, *slow, ("fast path / gymnasium, frames/s", f"{fast_fps / gym_fps:.1f}x", "")]
     rows.append(("load average (1 min) before / after", f"{load:.1f} / {os.getloadavg()[0]:.1f}", ""))
     print_table(rows)

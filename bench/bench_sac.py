@@ -79,6 +79,7 @@ def sb3_model(env: object) -> object:
 
 def sb3_update_ms(updates: int) -> float:
     import gymnasium as gym
+    import metaworld  # noqa: F401  (registers the Meta-World environments)
 
     env = gym.make("Meta-World/MT1", env_name="door-open-v3", seed=0)
     model = sb3_model(env)
@@ -104,6 +105,7 @@ def ours_loop_steps_per_s(steps: int) -> float:
 
 def sb3_loop_steps_per_s(steps: int) -> float:
     import gymnasium as gym
+    import metaworld  # noqa: F401  (registers the Meta-World environments)
 
     env = gym.make("Meta-World/MT1", env_name="door-open-v3", seed=0)
     model = sb3_model(env)

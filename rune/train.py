@@ -185,7 +185,8 @@ class Trainer:
                 labels=f"{self.feedback.labels_used()}/{c.feedback}", refresh=False,
             )  # fmt: skip
         bar.close()
-        self.evaluate()
+        if p.next_eval_step != p.env_step + self.config.eval_every:  # not just evaluated
+            self.evaluate()
         self.save_checkpoint()
         self.set_phase("done")
 

@@ -135,6 +135,8 @@ def encode_frames(frames: Iterable[np.ndarray], fps: float = 20, fmt: ClipFormat
     """
     if fmt not in MIME_TYPES:
         raise ValueError(f"unknown clip format {fmt!r}: choose one of {', '.join(MIME_TYPES)}")
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps}")
     frames = iter(frames)
     if fmt == "gif":
         return encode_gif(list(frames), fps)

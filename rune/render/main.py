@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -10,6 +11,7 @@ from typing import cast
 from rune.render.backend import RenderError
 from rune.render.clips import ClipFormat, EncodeError, encode_frames, render_pair_clip, write_atomic
 from rune.render.frames import SegmentRenderer
+from rune.types import Segment
 
 SUFFIX_FORMATS: dict[str, ClipFormat] = {".mp4": "mp4", ".gif": "gif"}
 """Output file suffixes and the clip format each one writes."""
@@ -17,6 +19,24 @@ SUFFIX_FORMATS: dict[str, ClipFormat] = {".mp4": "mp4", ".gif": "gif"}
 
 class UsageError(ValueError):
     """Arguments that cannot work together or point nowhere useful."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ClipSettings:
+    """How `rune render` draws and encodes a clip."""
+
+    width: int = 224
+    """Frame width of one segment."""
+    height: int = 224
+    """Frame height."""
+    camera: str | None = None
+    """MetaWorld camera; None: the task's camera from assets/tasks.json."""
+    fps: float = 20
+    """Playback frames per second."""
+    quality: bool = False
+    """Keep MetaWorld's shadows, reflections, skybox and multisampling (about 10x slower)."""
+    backend: str | None = None
+    """GL backend, `egl` or `osmesa`; None: `MUJOCO_GL`, else EGL."""
 
 
 def render_main(
@@ -38,10 +58,12 @@ def render_main(
     """
     from rune.store import StoreError
 
+    run_dir, out = Path(run_dir), Path(out)
+    settings = ClipSettings(width, height, camera, fps, quality, backend)
     try:
-        fmt = _check_paths(Path(run_dir), Path(out), query, segment)
-        clip = _render(Path(run_dir), query, segment, width, height, camera, fps, fmt, quality, backend)
-        write_atomic(Path(out), clip)
+        fmt = _check_paths(run_dir, out, query, segment)
+        segments = _read_segments(run_dir, query, segment)
+        write_atomic(out, _render(segments, fmt, settings))
     except (UsageError, StoreError, RenderError, EncodeError, ValueError) as error:
         print(f"rune render: error: {error}", file=sys.stderr)
         return 2 if isinstance(error, UsageError) else 1
@@ -62,40 +84,36 @@ def _check_paths(run_dir: Path, out: Path, query: int | None, segment: int | Non
     fmt = SUFFIX_FORMATS.get(out.suffix.lower())
     if fmt is None:
         raise UsageError(f"cannot tell the video format of {out}: name it .mp4 or .gif")
-    parent = out.parent if str(out.parent) else Path(".")
     if out.is_dir():
         raise UsageError(f"{out} is a directory: name a file such as {out / 'clip.mp4'}")
-    if not parent.is_dir() or not os.access(parent, os.W_OK):
-        raise UsageError(f"cannot write {out}: {parent} is not a writable directory")
+    if not out.parent.is_dir() or not os.access(out.parent, os.W_OK):
+        raise UsageError(f"cannot write {out}: {out.parent} is not a writable directory")
     return fmt
 
 
-def _render(
-    run_dir: Path,
-    query: int | None,
-    segment: int | None,
-    width: int,
-    height: int,
-    camera: str | None,
-    fps: float,
-    fmt: ClipFormat,
-    quality: bool,
-    backend: str | None,
-) -> bytes:
-    """The clip's bytes, read from the run's store and rendered."""
+def _read_segments(run_dir: Path, query: int | None, segment: int | None) -> list[Segment]:
+    """The query's two segments, or the one segment, from the run's store."""
     from rune.store import Store
 
     with Store.open(run_dir, create=False) as store:
-        if query is not None:
-            asked = store.get_query(query)
-            segments = [store.get_segment(asked.segment0_id), store.get_segment(asked.segment1_id)]
-        else:
-            segments = [store.get_segment(cast(int, segment))]
-    task = segments[0].task_state.task
-    # One render thread: a second one would take as long to open as this one clip takes to render.
-    with SegmentRenderer(
-        task, width, height, camera, quality=quality, backend=backend, threads=1
-    ) as renderer:
+        if query is None:
+            return [store.get_segment(cast(int, segment))]
+        asked = store.get_query(query)
+        return [store.get_segment(asked.segment0_id), store.get_segment(asked.segment1_id)]
+
+
+def _render(segments: list[Segment], fmt: ClipFormat, settings: ClipSettings) -> bytes:
+    """The clip of one segment, or of two side by side."""
+    renderer = SegmentRenderer(
+        segments[0].task_state.task,
+        settings.width,
+        settings.height,
+        settings.camera,
+        quality=settings.quality,
+        backend=settings.backend,
+        threads=1,  # a second thread would take as long to open as this one clip takes to render
+    )
+    with renderer:
         if len(segments) == 2:
-            return render_pair_clip(renderer, segments[0], segments[1], fps, fmt)
-        return encode_frames(renderer.render_segment(segments[0]), fps, fmt)
+            return render_pair_clip(renderer, segments[0], segments[1], settings.fps, fmt)
+        return encode_frames(renderer.render_segment(segments[0]), settings.fps, fmt)
