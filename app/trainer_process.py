@@ -45,7 +45,8 @@ def train_in_child(config: TrainConfig) -> None:
     select_backend()  # before anything imports mujoco: a scripted teacher may render
     from rune.train import run_training
 
-    run_training(config)
+    # The app shows the trainer's progress; a progress bar would only scroll the server's terminal.
+    run_training(dataclasses.replace(config, progress=False))
 
 
 class SpawnedTrainer:
