@@ -16,16 +16,16 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Generic, Literal, Protocol, TypeVar
 
 import numpy as np
 import torch
 
 from rune.buffer import BufferSpec, ReplayBuffer
-from rune.collect import Collector, EvalStats, evaluate
+from rune.collect import Collector, EvalStats, Policy, evaluate
 from rune.config import ConfigError, TrainConfig, validate
 from rune.envs import MetaWorldEnv, UnknownTaskError, check_task
-from rune.epic import coverage_from_random_policy, epic_distance_to_true
+from rune.epic import Coverage, coverage_from_random_policy, epic_distance_to_true
 from rune.feedback import FeedbackLoop, reward_metrics
 from rune.intrinsic import ExponentialDecay, IntrinsicReward, StateEntropyReward, make_intrinsic
 from rune.reward_model import RewardEnsemble
@@ -83,7 +83,149 @@ class MetricsLog:
             csv.writer(f).writerows([step, name, value] for name, value in values.items())
 
 
-class Trainer:
+class Agent(Policy, Protocol):
+    """What the shared loop needs of an agent: acting, and its state for checkpoints."""
+
+    def state_dict(self) -> dict[str, object]: ...
+
+    def load_state_dict(self, state: dict[str, object]) -> None: ...
+
+
+AgentT = TypeVar("AgentT", bound=Agent)
+PAUSE_POLL_SECONDS = 0.5
+"""How often a paused run checks whether it may continue."""
+
+
+class RunLoop(Generic[AgentT]):
+    """What every algorithm's loop shares: phases, checkpoints, feedback sessions, evaluation.
+
+    A subclass builds the attributes below in its `__init__` and supplies `learned_from_session`
+    (what the agent does once the reward model has learnt from a session).
+    """
+
+    config: TrainConfig
+    store: Store
+    run_id: str
+    run_dir: Path
+    device: torch.device
+    rng: np.random.Generator
+    eval_env: MetaWorldEnv
+    buffer: ReplayBuffer
+    agent: AgentT
+    ensemble: RewardEnsemble
+    state_entropy: StateEntropyReward
+    beta: ExponentialDecay
+    feedback: FeedbackLoop
+    metrics: MetricsLog
+    progress: Progress
+    coverage: Coverage | None
+    phase: Phase | None
+
+    def set_phase(self, phase: Phase) -> None:
+        """Record a phase change (the app shows it)."""
+        if phase != self.phase:
+            self.phase = phase
+            self.store.add_event(self.run_id, "phase", phase)
+
+    def checkpoint_extras(self) -> dict[str, object]:
+        """Algorithm-specific state to checkpoint beside the shared state."""
+        return {}
+
+    def load_checkpoint_extras(self, state: dict[str, object]) -> None:
+        """Inverse of `checkpoint_extras`."""
+
+    def save_checkpoint(self) -> None:
+        """Write agent, ensemble, counters, RNG and buffer, each atomically."""
+        self.buffer.save(self.run_dir / BUFFER)
+        state = {
+            "progress": dataclasses.asdict(self.progress),
+            "agent": self.agent.state_dict(),
+            "ensemble": self.ensemble.state_dict(),
+            "state_entropy": self.state_entropy.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            **self.checkpoint_extras(),
+        }
+        tmp = self.run_dir / (CHECKPOINT + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(self.run_dir / CHECKPOINT)
+
+    def load_checkpoint(self) -> None:
+        """Continue from the run directory's last checkpoint."""
+        state = torch.load(self.run_dir / CHECKPOINT, map_location=self.device, weights_only=False)
+        self.buffer.load(self.run_dir / BUFFER)
+        self.progress = Progress(**state["progress"])
+        self.agent.load_state_dict(state["agent"])
+        self.ensemble.load_state_dict(state["ensemble"])
+        self.state_entropy.load_state_dict(state["state_entropy"])
+        self.rng.bit_generator.state = state["rng"]
+        self.load_checkpoint_extras(state)
+        # Queries asked after the checkpoint are in the store: wait for them, never ask again.
+        last = self.store.last_session(self.run_id)
+        if last is not None and last >= self.progress.session:
+            self.progress.awaiting, self.progress.session = last, last + 1
+        # A new episode starts on resume: the interrupted one is cut off where the buffer ends.
+        self.progress.episode += 1
+
+    def feedback_session(self) -> None:
+        """Ask a session's queries and learn from their answers."""
+        p = self.progress
+        session = p.session
+        self.feedback.ask(self.buffer, session, first=p.sessions_trained == 0)
+        p.awaiting, p.session = session, session + 1
+        p.next_session_step = p.env_step + self.config.session_interval
+        self.save_checkpoint()
+        self.finish_session(session)
+
+    def finish_session(self, session: int) -> None:
+        """Wait for a session's labels, train the ensemble on all labels so far, then let the agent follow."""
+        first = self.progress.sessions_trained == 0
+        self.set_phase("waiting for labels")
+        self.feedback.wait(session, heartbeat=lambda: self.store.heartbeat(self.run_id))
+        self.set_phase("training the reward model")
+        stats = self.feedback.train_reward()
+        self.store.close_session(self.run_id, session)
+        self.progress.awaiting = None
+        if stats is None:  # every answer was a skip: nothing to learn from yet
+            return
+        self.learned_from_session(first)
+        self.metrics.log(self.progress.env_step, reward_metrics(stats))
+        self.progress.sessions_trained += 1
+        self.save_checkpoint()
+
+    def learned_from_session(self, first: bool) -> None:
+        """What the agent does after a reward update (`first`: the one that ends pre-training)."""
+        raise NotImplementedError
+
+    def evaluate(self) -> None:
+        """Deterministic episodes; success rate and true return into the metrics."""
+        stats: EvalStats = evaluate(self.agent, self.eval_env, self.config.eval_episodes)
+        p = self.progress
+        p.last_success, p.next_eval_step = stats.success_rate, p.env_step + self.config.eval_every
+        values = {
+            "eval/success_rate": stats.success_rate,
+            "eval/return": stats.mean_return,
+            "labels": float(self.feedback.labels_used()),
+            "beta": self.beta(p.env_step),
+        }
+        if self.coverage is not None and p.sessions_trained > 0:
+            values["reward/epic"] = epic_distance_to_true(
+                lambda o, a: self.ensemble.predict(o, a)[0], self.coverage
+            )
+        self.metrics.log(p.env_step, values)
+        self.store.heartbeat(self.run_id)
+
+    def hold_while_paused(self) -> None:
+        """Hold while the run is paused from the app, then restore the phase it was in."""
+        self.store.heartbeat(self.run_id)
+        previous = self.phase
+        while (run := self.store.get_run(self.run_id)) is not None and run.status == "paused":
+            self.set_phase("paused")
+            time.sleep(PAUSE_POLL_SECONDS)
+        if previous is not None and self.phase == "paused":
+            self.set_phase(previous)
+
+
+class Trainer(RunLoop[SAC]):
     """Runs one PEBBLE/RUNE run to its step budget; one method per phase of Algorithm 1."""
 
     def __init__(self, config: TrainConfig, store: Store, run_id: str, labeller: Labeller | None) -> None:
@@ -117,45 +259,13 @@ class Trainer:
         self.phase: Phase | None = None
         self.collector: Collector | None = None
 
-    # Bookkeeping.
+    def checkpoint_extras(self) -> dict[str, object]:
+        """The intrinsic reward's own state (a dynamics model, for the baselines)."""
+        return {"intrinsic": self.intrinsic.state_dict()}
 
-    def set_phase(self, phase: Phase) -> None:
-        """Record a phase change (the app shows it)."""
-        if phase != self.phase:
-            self.phase = phase
-            self.store.add_event(self.run_id, "phase", phase)
-
-    def save_checkpoint(self) -> None:
-        """Write agent, ensemble, counters, RNG and buffer, each atomically."""
-        self.buffer.save(self.run_dir / BUFFER)
-        state = {
-            "progress": dataclasses.asdict(self.progress),
-            "agent": self.agent.state_dict(),
-            "ensemble": self.ensemble.state_dict(),
-            "intrinsic": self.intrinsic.state_dict(),
-            "state_entropy": self.state_entropy.stats.state_dict(),
-            "rng": self.rng.bit_generator.state,
-        }
-        tmp = self.run_dir / (CHECKPOINT + ".tmp")
-        torch.save(state, tmp)
-        tmp.replace(self.run_dir / CHECKPOINT)
-
-    def load_checkpoint(self) -> None:
-        """Continue from the run directory's last checkpoint."""
-        state = torch.load(self.run_dir / CHECKPOINT, map_location=self.device, weights_only=False)
-        self.buffer.load(self.run_dir / BUFFER)
-        self.progress = Progress(**state["progress"])
-        self.agent.load_state_dict(state["agent"])
-        self.ensemble.load_state_dict(state["ensemble"])
-        self.intrinsic.load_state_dict(state["intrinsic"])
-        self.state_entropy.stats.load_state_dict(state["state_entropy"])
-        self.rng.bit_generator.state = state["rng"]
-        # Queries asked after the checkpoint are in the store: wait for them, never ask again.
-        last = self.store.last_session(self.run_id)
-        if last is not None and last >= self.progress.session:
-            self.progress.awaiting, self.progress.session = last, last + 1
-        # A new episode starts on resume: the interrupted one is cut off where the buffer ends.
-        self.progress.episode += 1
+    def load_checkpoint_extras(self, state: dict[str, object]) -> None:
+        """Inverse of `checkpoint_extras`."""
+        self.intrinsic.load_state_dict(state["intrinsic"])  # type: ignore[arg-type]
 
     # Phases.
 
@@ -226,65 +336,17 @@ class Trainer:
         batch = dataclasses.replace(batch, int_reward=self.intrinsic.bonus(batch))
         self.agent.update(batch, beta=self.beta(self.progress.env_step))
 
-    def feedback_session(self) -> None:
-        """Ask a session's queries and learn from their answers."""
-        p = self.progress
-        session = p.session
-        self.feedback.ask(self.buffer, session, first=p.sessions_trained == 0)
-        p.awaiting, p.session = session, session + 1
-        p.next_session_step = p.env_step + self.config.session_interval
-        self.save_checkpoint()
-        self.finish_session(session)
-
-    def finish_session(self, session: int) -> None:
-        """Wait for a session's labels, train the ensemble on all labels so far, relabel the buffer."""
-        first = self.progress.sessions_trained == 0
-        self.set_phase("waiting for labels")
-        self.feedback.wait(session, heartbeat=lambda: self.store.heartbeat(self.run_id))
-        self.set_phase("training the reward model")
-        stats = self.feedback.train_reward()
-        self.store.close_session(self.run_id, session)
-        if stats is None:  # every answer was a skip: nothing to learn from yet
-            self.progress.awaiting = None
-            return
+    def learned_from_session(self, first: bool) -> None:
+        """Relabel the whole buffer with the new ensemble; after pre-training, fresh critics."""
         self.set_phase("relabelling")
         self.feedback.relabel(self.buffer)
         if first:
             self.agent.reset_critic()  # PEBBLE: the pre-trained critic valued the entropy reward
-        self.metrics.log(self.progress.env_step, reward_metrics(stats))
-        self.progress.awaiting = None
-        self.progress.sessions_trained += 1
-        self.save_checkpoint()
-
-    def evaluate(self) -> None:
-        """Deterministic episodes; success rate and true return into the metrics."""
-        stats: EvalStats = evaluate(self.agent, self.eval_env, self.config.eval_episodes)
-        p = self.progress
-        p.last_success, p.next_eval_step = stats.success_rate, p.env_step + self.config.eval_every
-        values = {
-            "eval/success_rate": stats.success_rate,
-            "eval/return": stats.mean_return,
-            "labels": float(self.feedback.labels_used()),
-            "beta": self.beta(p.env_step),
-        }
-        if self.coverage is not None and p.sessions_trained > 0:
-            values["reward/epic"] = epic_distance_to_true(
-                lambda o, a: self.ensemble.predict(o, a)[0], self.coverage
-            )
-        self.metrics.log(p.env_step, values)
-        self.store.heartbeat(self.run_id)
 
     def wait_while_paused(self) -> None:
-        """Hold while the run is paused from the app; check now and then, not every step."""
-        if self.progress.env_step % 50:
-            return
-        self.store.heartbeat(self.run_id)
-        previous = self.phase
-        while (run := self.store.get_run(self.run_id)) is not None and run.status == "paused":
-            self.set_phase("paused")
-            time.sleep(0.5)
-        if previous is not None and self.phase == "paused":
-            self.set_phase(previous)
+        """Check for a pause now and then, not every step."""
+        if self.progress.env_step % 50 == 0:
+            self.hold_while_paused()
 
 
 class RunTrainer(Protocol):

@@ -20,24 +20,22 @@ against; each rollout is read back from it.
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 import torch
 
 from rune.buffer import BufferSpec, ReplayBuffer
-from rune.collect import Collector, evaluate
+from rune.collect import Collector
 from rune.config import PPO_METHODS, ConfigError, TrainConfig
 from rune.envs import MetaWorldEnv
-from rune.epic import coverage_from_random_policy, epic_distance_to_true
-from rune.feedback import FeedbackLoop, reward_metrics
+from rune.epic import coverage_from_random_policy
+from rune.feedback import FeedbackLoop
 from rune.intrinsic import ExponentialDecay, StateEntropyReward
 from rune.ppo import PPO, PPOStats, linear_clip_range
 from rune.reward_model import RewardEnsemble
 from rune.store import Store
-from rune.train import BUFFER, CHECKPOINT, METRICS_CSV, Labeller, MetricsLog, Phase, Progress
+from rune.train import METRICS_CSV, Labeller, MetricsLog, Phase, Progress, RunLoop
 
-PAUSE_POLL_SECONDS = 0.5
 """How often a paused run checks whether it may go on."""
 
 
@@ -62,7 +60,7 @@ def ppo_metrics(stats: PPOStats) -> dict[str, float]:
     return {f"ppo/{k}": float(v) for k, v in dataclasses.asdict(stats).items()}
 
 
-class PPOTrainer:
+class PPOTrainer(RunLoop[PPO]):
     """Runs one PrefPPO run to its step budget; the constructor and public methods are `Trainer`'s."""
 
     def __init__(self, config: TrainConfig, store: Store, run_id: str, labeller: Labeller | None) -> None:
@@ -98,44 +96,6 @@ class PPOTrainer:
         )
         self.phase: Phase | None = None
         self.collector: Collector | None = None
-
-    # Bookkeeping.
-
-    def set_phase(self, phase: Phase) -> None:
-        """Record a phase change (the app shows it)."""
-        if phase != self.phase:
-            self.phase = phase
-            self.store.add_event(self.run_id, "phase", phase)
-
-    def save_checkpoint(self) -> None:
-        """Write agent, ensemble, counters, RNG and buffer, each atomically (always between rollouts)."""
-        self.buffer.save(self.run_dir / BUFFER)
-        state = {
-            "progress": dataclasses.asdict(self.progress),
-            "agent": self.agent.state_dict(),
-            "ensemble": self.ensemble.state_dict(),
-            "state_entropy": self.state_entropy.state_dict(),
-            "rng": self.rng.bit_generator.state,
-        }
-        tmp = self.run_dir / (CHECKPOINT + ".tmp")
-        torch.save(state, tmp)
-        tmp.replace(self.run_dir / CHECKPOINT)
-
-    def load_checkpoint(self) -> None:
-        """Continue from the run directory's last checkpoint."""
-        state = torch.load(self.run_dir / CHECKPOINT, map_location=self.device, weights_only=False)
-        self.buffer.load(self.run_dir / BUFFER)
-        self.progress = Progress(**state["progress"])
-        self.agent.load_state_dict(state["agent"])
-        self.ensemble.load_state_dict(state["ensemble"])
-        self.state_entropy.load_state_dict(state["state_entropy"])
-        self.rng.bit_generator.state = state["rng"]
-        # Queries asked after the checkpoint are in the store: wait for them, never ask again.
-        last = self.store.last_session(self.run_id)
-        if last is not None and last >= self.progress.session:
-            self.progress.awaiting, self.progress.session = last, last + 1
-        # A new episode starts on resume: the interrupted one is cut off where the buffer ends.
-        self.progress.episode += 1
 
     # Phases.
 
@@ -233,61 +193,11 @@ class PPOTrainer:
         self.agent.observe(batch.obs)
         self.metrics.log(self.progress.env_step, {**ppo_metrics(stats), "ppo/reward": float(reward.mean())})
 
-    def feedback_session(self) -> None:
-        """Ask a session's queries and learn from their answers."""
-        p = self.progress
-        session = p.session
-        self.feedback.ask(self.buffer, session, first=p.sessions_trained == 0)
-        p.awaiting, p.session = session, session + 1
-        p.next_session_step = p.env_step + self.config.session_interval
-        self.save_checkpoint()
-        self.finish_session(session)
-
-    def finish_session(self, session: int) -> None:
-        """Wait for a session's labels and train the ensemble on all labels so far.
-
-        Nothing is relabelled: every rollout is rewarded afresh by the ensemble of its moment.
-        """
-        first = self.progress.sessions_trained == 0
-        self.set_phase("waiting for labels")
-        self.feedback.wait(session, heartbeat=lambda: self.store.heartbeat(self.run_id))
-        self.set_phase("training the reward model")
-        stats = self.feedback.train_reward()
-        self.store.close_session(self.run_id, session)
-        self.progress.awaiting = None
-        if stats is None:  # every answer was a skip: nothing to learn from yet
-            return
+    def learned_from_session(self, first: bool) -> None:
+        """Nothing to relabel (every rollout is rewarded afresh); after pre-training, a fresh critic."""
         if first:
             self.agent.reset_critic()  # PrefPPO: the pre-trained value function valued the entropy reward
-        self.metrics.log(self.progress.env_step, reward_metrics(stats))
-        self.progress.sessions_trained += 1
-        self.save_checkpoint()
-
-    def evaluate(self) -> None:
-        """Deterministic episodes; success rate and true return into the metrics."""
-        # collect.evaluate is annotated for SAC but needs only `act(obs, deterministic)` and `device`.
-        stats = evaluate(self.agent, self.eval_env, self.config.eval_episodes)
-        p = self.progress
-        p.last_success, p.next_eval_step = stats.success_rate, p.env_step + self.config.eval_every
-        values = {
-            "eval/success_rate": stats.success_rate,
-            "eval/return": stats.mean_return,
-            "labels": float(self.feedback.labels_used()),
-            "beta": self.beta(p.env_step),
-        }
-        if self.coverage is not None and p.sessions_trained > 0:
-            values["reward/epic"] = epic_distance_to_true(
-                lambda obs, act: self.ensemble.predict(obs, act)[0], self.coverage
-            )
-        self.metrics.log(p.env_step, values)
-        self.store.heartbeat(self.run_id)
 
     def wait_while_paused(self) -> None:
-        """Hold while the run is paused from the app (checked between rollouts)."""
-        self.store.heartbeat(self.run_id)
-        previous = self.phase
-        while (run := self.store.get_run(self.run_id)) is not None and run.status == "paused":
-            self.set_phase("paused")
-            time.sleep(PAUSE_POLL_SECONDS)
-        if previous is not None and self.phase == "paused":
-            self.set_phase(previous)
+        """Checked between rollouts."""
+        self.hold_while_paused()
