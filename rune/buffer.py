@@ -93,8 +93,10 @@ class ReplayBuffer:
         for stale in [e for e in self.task_states if e < oldest]:
             del self.task_states[stale]
 
-    def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device) -> Batch:
-        """A uniform minibatch of stored transitions."""
+    def sample(
+        self, batch_size: int, rng: np.random.Generator, device: torch.device, task_reward: bool = False
+    ) -> Batch:
+        """A uniform minibatch of stored transitions; `task_reward` puts the true reward in `ext_reward`."""
         idx = rng.integers(0, self.size, size=batch_size)
 
         def t(a: np.ndarray) -> torch.Tensor:
@@ -104,7 +106,7 @@ class ReplayBuffer:
             obs=t(self.obs),
             act=t(self.act),
             next_obs=t(self.next_obs),
-            ext_reward=t(self.ext_reward),
+            ext_reward=t(self.true_reward if task_reward else self.ext_reward),
             int_reward=t(self.int_reward),
             not_done=torch.from_numpy(1.0 - self.terminated[idx].astype(np.float32)).to(device),
         )

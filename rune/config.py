@@ -9,8 +9,10 @@ from typing import Literal
 from rune.ppo import PPOConfig
 from rune.sac import SACConfig
 
-Method = Literal["rune", "pebble", "statent", "disagreement", "icm"]
-"""`rune`: ensemble-std bonus; `pebble`: no bonus; the rest: the paper's exploration baselines."""
+Method = Literal["rune", "pebble", "statent", "disagreement", "icm", "task-reward"]
+"""`rune`: ensemble-std bonus; `pebble`: no bonus; `statent`, `disagreement`, `icm`: the paper's
+exploration baselines; `task-reward`: SAC on the environment's own reward with no labels and no
+pre-training, the upper bound the paper's figures plot."""
 
 PPO_METHODS: tuple[Method, ...] = ("rune", "pebble")
 """Methods PrefPPO supports (the paper compares PrefPPO with and without RUNE)."""
@@ -23,7 +25,7 @@ class TrainConfig:
     task: str = "door-close-v3"
     """MetaWorld v3 task name."""
     method: Method = "rune"
-    """Exploration bonus added to the learned reward."""
+    """Exploration bonus added to the learned reward (or `task-reward`: no learned reward at all)."""
     algo: Literal["sac", "ppo"] = "sac"
     """RL algorithm: `sac` (PEBBLE) or `ppo` (PrefPPO)."""
     teacher: str = "oracle"

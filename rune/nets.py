@@ -42,9 +42,10 @@ class StackedMLP(nn.Module):
         self.activation = activation
 
     def _act(self, x: torch.Tensor) -> torch.Tensor:
+        # In place: the layer's fresh output is not needed by its own backward, only the activation's.
         if self.activation == "leaky_relu":
-            return torch.nn.functional.leaky_relu(x)
-        return torch.relu(x)
+            return torch.nn.functional.leaky_relu_(x)
+        return x.relu_()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Apply every member: `(n, B, in)` or shared `(B, in)` to `(n, B, out)`."""

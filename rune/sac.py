@@ -159,7 +159,9 @@ class SAC:
         return net.to(self.device)
 
     def _adam(self, params: object, lr: float) -> torch.optim.Adam:
-        return torch.optim.Adam(params, lr=lr, betas=self.config.adam_betas)  # type: ignore[arg-type]
+        # The fused kernel does Adam's arithmetic in one pass per tensor instead of one per operation.
+        fused = self.device.type in ("cpu", "cuda")
+        return torch.optim.Adam(params, lr=lr, betas=self.config.adam_betas, fused=fused)  # type: ignore[arg-type]
 
     @property
     def alpha(self) -> torch.Tensor:

@@ -258,6 +258,7 @@ class Trainer(RunLoop[SAC]):
             self.coverage = coverage_from_random_policy(self.eval_env, config.epic_samples, epic_rng)
         self.phase: Phase | None = None
         self.collector: Collector | None = None
+        self.asks_labels = config.method != "task-reward"
 
     def checkpoint_extras(self) -> dict[str, object]:
         """The intrinsic reward's own state (a dynamics model, for the baselines)."""
@@ -282,7 +283,7 @@ class Trainer(RunLoop[SAC]):
             self.finish_session(p.awaiting)
         while p.env_step < c.steps:
             self.wait_while_paused()
-            if p.env_step >= p.next_session_step and self.feedback.budget_left() > 0:
+            if self.asks_labels and p.env_step >= p.next_session_step and self.feedback.budget_left() > 0:
                 self.feedback_session()
             self.collect_and_update()
             if p.env_step >= p.next_eval_step:
@@ -315,6 +316,9 @@ class Trainer(RunLoop[SAC]):
             )
         if random_phase:
             self.set_phase("collecting")
+        elif not self.asks_labels:
+            self.set_phase("learning")
+            self.task_reward_step()
         elif self.progress.sessions_trained == 0:
             self.set_phase("pre-training")
             self.pretrain_step()
@@ -335,6 +339,11 @@ class Trainer(RunLoop[SAC]):
         self.intrinsic.observe(batch)
         batch = dataclasses.replace(batch, int_reward=self.intrinsic.bonus(batch))
         self.agent.update(batch, beta=self.beta(self.progress.env_step))
+
+    def task_reward_step(self) -> None:
+        """SAC on the environment's own reward: the `task-reward` upper bound."""
+        batch = self.buffer.sample(self.config.sac.batch_size, self.rng, self.device, task_reward=True)
+        self.agent.update(batch)
 
     def learned_from_session(self, first: bool) -> None:
         """Relabel the whole buffer with the new ensemble; after pre-training, fresh critics."""
@@ -375,7 +384,7 @@ TRAINERS: dict[str, TrainerFactory] = {"sac": Trainer, "ppo": _ppo_trainer}
 
 def _intrinsic_for(config: TrainConfig, obs_dim: int, act_dim: int, device: torch.device) -> IntrinsicReward:
     """The method's exploration bonus (`pebble` has none)."""
-    name = {"pebble": "none"}.get(config.method, config.method)
+    name = {"pebble": "none", "task-reward": "none"}.get(config.method, config.method)
     options = {"k": config.knn_k} if name == "statent" else {}
     generator = torch.Generator().manual_seed(config.seed + 3)
     return make_intrinsic(name, obs_dim, act_dim, device, generator, **options)

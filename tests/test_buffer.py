@@ -62,6 +62,16 @@ def test_sample_returns_tensors_of_the_batch_size() -> None:
     assert batch.obs.dtype == torch.float32
 
 
+def test_sample_can_carry_the_task_reward_instead_of_the_learned_one() -> None:
+    buffer = _filled(capacity=50, n=30)  # slot t holds true reward t
+    buffer.relabel(_reward_fn)
+    batch = buffer.sample(16, np.random.default_rng(0), torch.device("cpu"), task_reward=True)
+    slots = batch.ext_reward.numpy().astype(int)
+    np.testing.assert_array_equal(batch.obs.numpy(), buffer.obs[slots])
+    learned = buffer.sample(16, np.random.default_rng(0), torch.device("cpu"))
+    np.testing.assert_array_equal(learned.ext_reward.numpy(), buffer.ext_reward[slots])
+
+
 def test_save_and_load_round_trip(tmp_path) -> None:
     buffer = _filled(capacity=50, n=137)
     buffer.save(tmp_path / "buffer.npz")

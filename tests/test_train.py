@@ -47,6 +47,16 @@ def test_tiny_run_learns_from_40_labels_and_is_deterministic(tmp_path: Path) -> 
         assert [e.message for e in store.events(run.id, kind="phase")][-1] == "done"
 
 
+def test_task_reward_run_asks_for_no_labels_and_skips_pre_training(tmp_path: Path) -> None:
+    _train(tmp_path / "sac", "--method", "task-reward", "--steps", "700")
+    with Store.open(tmp_path / "sac") as store:
+        run = store.runs()[0]
+        assert run.status == "finished" and store.last_session(run.id) is None
+        phases = {e.message for e in store.events(run.id, kind="phase")}
+    assert phases == {"collecting", "learning", "done"}
+    assert "eval/success_rate" in (tmp_path / "sac" / "metrics.csv").read_text()
+
+
 def test_killed_run_resumes_without_losing_or_repeating_a_label(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     command = [sys.executable, "-m", "rune", "train", *TINY, "--run-dir", str(run_dir)]
