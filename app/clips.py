@@ -13,17 +13,13 @@ import contextlib
 import dataclasses
 import html
 import logging
-import queue
 import threading
 from collections.abc import Callable
-from concurrent.futures import Future
-
-import numpy as np
 
 from app.runs import ActiveRun
-from rune.render import MIME_TYPES, ClipCache, SegmentRenderer, clip_format, encode_pair
+from rune.render import MIME_TYPES, ClipCache, SegmentRenderer, clip_format, render_pair_clip
 from rune.store import Store, StoreError
-from rune.types import Query, Segment
+from rune.types import Query
 
 log = logging.getLogger(__name__)
 
@@ -91,51 +87,18 @@ class ClipTarget:
 
 
 RENDER_THREADS = 2
-"""Segments rendered at once. The software rasteriser renders in the calling thread, so two
-threads put the two segments of a pair on two cores: the first pair of a session is ready in
-about the time of one segment. The trainer waits for labels meanwhile, so the cores are free."""
-
-
-class _RenderThread:
-    """A thread with its own off-screen renderers, one per task: a GL context belongs to a thread."""
-
-    def __init__(self, width: int, height: int, name: str) -> None:
-        self.width, self.height = width, height
-        self._jobs: queue.SimpleQueue[tuple[str, Segment | None, Future[np.ndarray | None]] | None] = (
-            queue.SimpleQueue()
-        )
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
-
-    def submit(self, task: str, segment: Segment | None) -> Future[np.ndarray | None]:
-        """Render `segment` ((H, h, w, 3) uint8); None only opens the task's renderer."""
-        future: Future[np.ndarray | None] = Future()
-        self._jobs.put((task, segment, future))
-        return future
-
-    def stop(self, timeout: float) -> None:
-        """Close the renderers and end the thread."""
-        self._jobs.put(None)
-        self._thread.join(timeout)
-
-    def _run(self) -> None:
-        with contextlib.ExitStack() as stack:
-            renderers: dict[str, SegmentRenderer] = {}
-            while (job := self._jobs.get()) is not None:
-                task, segment, future = job
-                try:
-                    if task not in renderers:
-                        renderers[task] = stack.enter_context(SegmentRenderer(task, self.width, self.height))
-                    future.set_result(None if segment is None else renderers[task].render_segment(segment))
-                except Exception as error:
-                    future.set_exception(error)
+"""Render threads per task. The software rasteriser renders in the calling thread, so two threads
+put the frames of a pair on two cores while ffmpeg encodes the finished ones: the first pair of a
+session is ready in about the time of one segment. The trainer waits for labels meanwhile, so the
+cores are free."""
 
 
 class ClipWorker:
     """Pending queries' clips into the cache before anyone claims them, in background threads.
 
-    A dispatcher thread picks the next query, has its two segments rendered at once by the
-    render threads, encodes the pair and stores it; `on_ready(query_id)` then runs in it.
+    A dispatcher thread picks the next query and has `render_pair_clip` render its two segments
+    over the task's render threads while ffmpeg encodes the finished frames; it stores the clip and
+    then runs `on_ready(query_id)`.
     """
 
     def __init__(
@@ -202,35 +165,34 @@ class ClipWorker:
     # The dispatcher thread.
 
     def _run(self) -> None:
-        renderers = [_RenderThread(self.width, self.height, f"rune-render-{i}") for i in range(self.threads)]
-        opened: set[str] = set()
-        try:
+        with contextlib.ExitStack() as stack:
+            renderers: dict[str, SegmentRenderer | None] = {}
             while not self._stopping.is_set():
                 target = self._target
-                if target is not None and target.task not in opened:
+                if target is not None and target.task not in renderers:
                     # Opened as soon as a run is followed: the first pair of a session then costs
                     # only its own frames, not the renderers' start-up too.
-                    self._open(renderers, target.task)
-                    opened.add(target.task)
-                job = None if target is None or self.broken else self._next_job(target)
-                if target is None or job is None:
+                    renderers[target.task] = self._open(stack, target.task)
+                renderer = None if target is None else renderers[target.task]
+                job = None if target is None or renderer is None else self._next_job(target)
+                if target is None or renderer is None or job is None:
                     self._wake.wait(POLL_SECONDS)
                     self._wake.clear()
                     continue
-                self._render(target, job, renderers)
-        finally:
-            for renderer in renderers:
-                renderer.stop(timeout=5.0)
+                self._render(target, job, renderer)
 
-    def _open(self, renderers: list[_RenderThread], task: str) -> None:
+    def _open(self, stack: contextlib.ExitStack, task: str) -> SegmentRenderer | None:
+        """The task's renderer with all its threads up, or None (no GL here: every pair says why)."""
         try:
-            for future in [renderer.submit(task, None) for renderer in renderers]:
-                future.result()
-        except Exception as error:  # no GL here: every pair says why instead of waiting forever
+            renderer = SegmentRenderer(task, self.width, self.height, threads=self.threads)
+        except Exception as error:
             self.broken = f"clips cannot be rendered here: {error}"
             log.error("%s", self.broken)
-        else:
-            self.broken = None
+            return None
+        stack.enter_context(renderer)
+        renderer.wait_ready()
+        self.broken = None
+        return renderer
 
     def _next_job(self, target: ClipTarget) -> Query | None:
         try:
@@ -250,13 +212,10 @@ class ClipWorker:
             self._feed = OpenQueries(target.store, target.run_id)
         return self._feed
 
-    def _render(self, target: ClipTarget, query: Query, renderers: list[_RenderThread]) -> None:
+    def _render(self, target: ClipTarget, query: Query, renderer: SegmentRenderer) -> None:
         try:
-            segments = [target.store.get_segment(i) for i in (query.segment0_id, query.segment1_id)]
-            jobs = [renderers[k % len(renderers)].submit(target.task, s) for k, s in enumerate(segments)]
-            left, right = (job.result() for job in jobs)
-            assert left is not None and right is not None
-            clip = encode_pair(left, right, fps=self.fps)
+            left, right = (target.store.get_segment(i) for i in (query.segment0_id, query.segment1_id))
+            clip = render_pair_clip(renderer, left, right, fps=self.fps)
         except Exception as error:  # one bad segment must not stop the clips of every other query
             log.exception("cannot render query %d", query.id)
             self._failed[query.id] = f"{type(error).__name__}: {error}"
