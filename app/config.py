@@ -9,6 +9,18 @@ import tyro
 
 from rune.config import TrainConfig
 
+SITTING_RUN = TrainConfig(
+    feedback=500,
+    teacher="human",
+    steps=30_000,
+    unsup_steps=4000,
+    session_interval=2500,
+    eval_every=2500,
+    checkpoint_every=2500,
+)
+"""`rune serve`'s default run: one person can label it in a sitting on a laptop's CPU (ten sessions
+of 50 pairs, a couple of minutes of training apart) and see the success rate rise."""
+
 
 @dataclasses.dataclass(frozen=True)
 class ServeConfig:
@@ -19,9 +31,10 @@ class ServeConfig:
     port: int = 8080
     """Port to listen on (0 picks a free one)."""
     train: Annotated[TrainConfig, tyro.conf.arg(name="", prefix_name=False)] = dataclasses.field(
-        default_factory=lambda: TrainConfig(feedback=500, teacher="human")
+        default_factory=lambda: SITTING_RUN
     )
-    """The run the app trains (default: door-close-v3, RUNE, 500 labels, people as the teacher)."""
+    """The run the app trains (default: door-close-v3, RUNE, 500 labels over 30k steps, people as
+    the teacher; `--steps 500000 --unsup-steps 9000 --session-interval 10000` is the paper's length)."""
     lease_seconds: float = 300.0
     """A shown pair returns to the queue if not answered within this time."""
     prerender: int = 3
