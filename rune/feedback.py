@@ -13,7 +13,7 @@ import numpy as np
 
 from rune.buffer import ReplayBuffer
 from rune.config import TrainConfig
-from rune.reward_model import PreferenceDataset, RewardEnsemble, RewardTrainStats
+from rune.reward_model import RewardEnsemble, RewardTrainStats, TrainingPairs
 from rune.selectors import make_selector, sample_candidates, selector_for_session
 from rune.store import Store
 from rune.types import Segment
@@ -80,14 +80,14 @@ class FeedbackLoop:
             heartbeat()
             time.sleep(WAIT_POLL_SECONDS)
 
-    def dataset(self) -> PreferenceDataset | None:
+    def dataset(self) -> TrainingPairs | None:
         """Every non-skip label of the run so far, as a training set (None before the first)."""
         pairs = self.store.answered_pairs(self.run_id)
         if not pairs:
             return None
         left = [self._segment(p.segment0_id) for p in pairs]
         right = [self._segment(p.segment1_id) for p in pairs]
-        return PreferenceDataset.from_pairs(left, right, [p.label for p in pairs])
+        return TrainingPairs.from_pairs(left, right, [p.label for p in pairs])
 
     def _segment(self, segment_id: int) -> Segment:
         if segment_id not in self._segments:

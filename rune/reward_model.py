@@ -37,7 +37,7 @@ def _check(name: str, array: np.ndarray, ndim: int, like: np.ndarray | None = No
 
 
 class LabelledPairs(Protocol):
-    """What reward training reads: this module's `PreferenceDataset`, or `rune.dataset`'s."""
+    """What reward training reads: `TrainingPairs`, or an exported `rune.dataset.PreferenceDataset`."""
 
     @property
     def obs0(self) -> np.ndarray: ...
@@ -52,7 +52,7 @@ class LabelledPairs(Protocol):
 
 
 @dataclasses.dataclass(frozen=True)
-class PreferenceDataset:
+class TrainingPairs:
     """Labelled segment pairs, skips already left out: what the reward model trains on."""
 
     obs0: np.ndarray
@@ -81,7 +81,7 @@ class PreferenceDataset:
     @classmethod
     def from_pairs(
         cls, segments0: Sequence[Segment], segments1: Sequence[Segment], labels: Sequence[float]
-    ) -> PreferenceDataset:
+    ) -> TrainingPairs:
         """Stack labelled pairs of segments (labels as in `rune.types.CHOICE_TO_LABEL`, no skips)."""
         return cls(
             obs0=np.stack([s.obs for s in segments0]),

@@ -10,8 +10,8 @@ import torch
 from torch import nn
 
 from rune.reward_model import (
-    PreferenceDataset,
     RewardEnsemble,
+    TrainingPairs,
     bradley_terry_loss,
     member_permutations,
     preference_probability,
@@ -34,12 +34,12 @@ def random_walks(n: int, horizon: int, rng: np.random.Generator) -> tuple[np.nda
 
 def linear_reward_pairs(
     n: int, horizon: int, rng: np.random.Generator, weights: np.ndarray
-) -> tuple[PreferenceDataset, np.ndarray, np.ndarray]:
+) -> tuple[TrainingPairs, np.ndarray, np.ndarray]:
     """Segment pairs labelled by an oracle on reward = weights . obs; also their true returns."""
     (obs0, act0), (obs1, act1) = random_walks(n, horizon, rng), random_walks(n, horizon, rng)
     return0, return1 = (obs0 @ weights).sum(-1), (obs1 @ weights).sum(-1)
     label = (return1 > return0).astype(np.float32)
-    return PreferenceDataset(obs0, act0, obs1, act1, label), return0, return1
+    return TrainingPairs(obs0, act0, obs1, act1, label), return0, return1
 
 
 def naive_member(ensemble: RewardEnsemble, member: int) -> nn.Sequential:
@@ -154,7 +154,7 @@ def test_training_stops_early_at_the_accuracy_threshold() -> None:
 def test_equal_labels_train_towards_indifference_and_have_no_accuracy() -> None:
     rng = np.random.default_rng(0)
     data, _, _ = linear_reward_pairs(32, 5, rng, np.ones(OBS_DIM, np.float32))
-    ties = PreferenceDataset(data.obs0, data.act0, data.obs1, data.act1, np.full(32, 0.5, np.float32))
+    ties = TrainingPairs(data.obs0, data.act0, data.obs1, data.act1, np.full(32, 0.5, np.float32))
     ensemble = make_ensemble(hidden=32)
     stats = ensemble.train(ties, epochs=30, rng=rng)
     assert stats.epochs == 30  # NaN accuracy never triggers the early stop
@@ -198,11 +198,11 @@ def test_state_dict_round_trip_restores_weights_and_optimiser() -> None:
 def test_dataset_rejects_mismatched_arrays() -> None:
     obs, act = np.zeros((4, 5, OBS_DIM), np.float32), np.zeros((4, 5, ACT_DIM), np.float32)
     with pytest.raises(ValueError, match="act1"):
-        PreferenceDataset(obs, act, obs, act[:, :3], np.zeros(4, np.float32))
+        TrainingPairs(obs, act, obs, act[:, :3], np.zeros(4, np.float32))
     with pytest.raises(ValueError, match="obs0"):
-        PreferenceDataset(obs.astype(np.float64), act, obs, act, np.zeros(4, np.float32))
+        TrainingPairs(obs.astype(np.float64), act, obs, act, np.zeros(4, np.float32))
     with pytest.raises(ValueError, match="lie in"):
-        PreferenceDataset(obs, act, obs, act, np.full(4, 2.0, np.float32))
-    empty = PreferenceDataset(obs[:0], act[:0], obs[:0], act[:0], np.zeros(0, np.float32))
+        TrainingPairs(obs, act, obs, act, np.full(4, 2.0, np.float32))
+    empty = TrainingPairs(obs[:0], act[:0], obs[:0], act[:0], np.zeros(0, np.float32))
     with pytest.raises(ValueError, match="empty"):
         make_ensemble(hidden=8).train(empty, 1, rng=np.random.default_rng())
