@@ -8,8 +8,11 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-TASKS_JSON = Path(__file__).resolve().parents[2] / "assets" / "tasks.json"
-"""Per-task cameras and instructions: one entry per MetaWorld task, plus `default`."""
+_PACKAGE = Path(__file__).resolve().parents[1]
+_PLACES = (_PACKAGE.parent / "assets" / "tasks.json", _PACKAGE / "assets" / "tasks.json")
+TASKS_JSON = next((path for path in _PLACES if path.exists()), _PLACES[0])
+"""Per-task cameras and instructions: one entry per MetaWorld task, plus `default`. It lives in the
+repository's assets/ folder, which a wheel carries as rune/assets."""
 
 UPSIDE_DOWN_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
 """MetaWorld cameras whose images come out rotated by 180 degrees."""
