@@ -6,10 +6,10 @@ cell can be inspected, exported or resumed like a run of `rune train`. Running t
 again skips the finished cells and resumes the others from their checkpoints.
 
 Cells run in local processes (`--workers N`, started with spawn, one fresh process per cell) or,
-with `--ray-address`, as Ray tasks (then OUT must be on a filesystem every node shares, and rune
-installed on each). Afterwards `OUT/summary.md` holds the paper's Table 1 for the
-grid (mean ± sample std over seeds of the final evaluation's success rate) and `OUT/curves/` one
-learning-curve PNG per task and budget, comparing the methods.
+with `--ray-address`, as Ray tasks, again one fresh worker process per cell (then OUT must be on a
+filesystem every node shares, and rune installed on each). Afterwards `OUT/summary.md` holds the
+paper's Table 1 for the grid (mean ± sample std over seeds of the final evaluation's success rate)
+and `OUT/curves/` one learning-curve PNG per task and budget, comparing the methods.
 
 The command line builds `ExperimentConfig` before it knows which subcommand runs, so this module
 imports no more than `rune.config` does: training, plotting and Ray are imported where used.
@@ -46,6 +46,7 @@ LABELS: dict[tuple[str, str], str] = {
     ("sac", "statent"): "PEBBLE + StateEnt",
     ("sac", "disagreement"): "PEBBLE + Disagreement",
     ("sac", "icm"): "PEBBLE + ICM",
+    ("sac", "task-reward"): "SAC with task reward",
     ("ppo", "pebble"): "PrefPPO",
     ("ppo", "rune"): "PrefPPO + RUNE",
 }
@@ -71,10 +72,12 @@ class ExperimentConfig:
     base: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     """Every other option of the runs (`--base.steps`, `--base.sac.hidden`, ...); no progress bars."""
     workers: int = 1
-    """Cells trained at once in local processes; each gets cores / workers torch threads (and asks Ray
-    for as many CPUs) unless `--base.threads` says otherwise."""
+    """Cells trained at once in local processes; each gets cores / workers torch threads unless
+    `--base.threads` says otherwise. On Ray each cell asks for a CPU per thread (and a GPU unless
+    `--base.device` is cpu), so a node runs as many cells at once as its CPUs hold."""
     ray_address: str | None = None
-    """Run the cells as Ray tasks on this cluster address (`local` starts one here, `auto` joins one)."""
+    """Run the cells as Ray tasks on this cluster address (`local` starts one here, `auto` joins the
+    running one, `ray://HOST:10001` connects a Ray client)."""
     summary_only: bool = False
     """Train nothing: summarise what the run directories already hold."""
 
@@ -117,6 +120,12 @@ class Outcome:
     """The error as one line, or None when the run finished."""
     seconds: float
     """Wall time spent on it."""
+
+
+def one_line(error: BaseException) -> str:
+    """The error's type and the first line of its message (Ray's carry the remote traceback)."""
+    lines = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
 
 
 def grid(config: ExperimentConfig) -> list[Cell]:
@@ -166,7 +175,7 @@ def train_cell(config: TrainConfig) -> Outcome:
     try:
         run_training(config)
     except Exception as error:
-        return Outcome(f"{type(error).__name__}: {error}", time.monotonic() - start)
+        return Outcome(one_line(error), time.monotonic() - start)
     return Outcome(None, time.monotonic() - start)
 
 
@@ -184,31 +193,79 @@ def run_local(configs: Sequence[TrainConfig], workers: int, report: Report) -> N
             try:
                 outcome = future.result()
             except Exception as error:  # the worker process died (killed, out of memory)
-                outcome = Outcome(f"{type(error).__name__}: {error}", float("nan"))
+                outcome = Outcome(one_line(error), float("nan"))
             report(futures[future], outcome)
     finally:
         # On an interrupt, cells not yet started must not start: they resume next time.
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-class RayMissingError(RuntimeError):
-    """`--ray-address` was given but Ray is not installed."""
+class RayClusterError(RuntimeError):
+    """`--ray-address` was given but Ray is not installed, its cluster cannot be reached, or no node of
+    it can hold a run."""
+
+
+def ray_resources(config: TrainConfig) -> dict[str, float]:
+    """What one cell asks Ray for: a CPU per torch thread, and a GPU unless it trains on the CPU (Ray
+    hides the GPUs from tasks that ask for none)."""
+    return {"CPU": float(config.threads or 1), "GPU": 0.0 if config.device == "cpu" else 1.0}
+
+
+_FEWER = {
+    "CPU": "fewer --base.threads (by default this machine's cores / --workers)",
+    "GPU": "--base.device cpu",
+}
+"""How to ask Ray for less of each resource."""
+
+
+def check_fits(need: dict[str, float], nodes: Sequence[dict[str, float]]) -> None:
+    """Raise unless some node holds `need`: Ray would keep a task that fits nowhere pending forever
+    (so an autoscaling cluster needs such a node up when the grid starts)."""
+
+    def fits(names: Iterable[str], node: dict[str, float]) -> bool:
+        return all(node.get(name, 0.0) >= need[name] for name in names)
+
+    if any(fits(need, node) for node in nodes):
+        return
+    asked = [name for name, amount in need.items() if amount]
+    short = [name for name in asked if not any(fits([name], node) for node in nodes)] or asked
+    largest = max(nodes, key=lambda node: node.get("CPU", 0.0), default={})
+    raise RayClusterError(
+        f"each run asks Ray for {', '.join(f'{need[n]:g} {n}' for n in asked)}, which no node of the "
+        f"cluster has (the largest: {', '.join(f'{largest.get(n, 0.0):g} {n}' for n in need)}): "
+        f"give {' or '.join(_FEWER[n] for n in short)}"
+    )
 
 
 def run_ray(configs: Sequence[TrainConfig], address: str, report: Report) -> None:
-    """Train `configs` as Ray tasks, each asking for as many CPUs as its torch threads."""
+    """Train `configs` as Ray tasks, a fresh worker process per cell, each asking for `ray_resources`.
+
+    A task is never retried: a retry would start the run again over its own directory. A worker that
+    dies is reported like a failed run, which the next command resumes from its checkpoint.
+    """
     import ray
 
-    ray.init(address=address)
     try:
-        task = ray.remote(train_cell)
-        pending = {task.options(num_cpus=c.threads or 1).remote(c): c for c in configs}
+        ray.init(address=address)
+    except ConnectionError as error:  # a Ray client's message ends in the server's traceback: keep its end
+        last = str(error).strip().splitlines()[-1:]
+        raise RayClusterError(f"--ray-address {address}: {''.join(last)}") from None
+    try:
+        nodes = [node["Resources"] for node in ray.nodes() if node["Alive"]]
+        needs = [ray_resources(c) for c in configs]
+        for need in needs:
+            check_fits(need, nodes)
+        task = ray.remote(max_calls=1, max_retries=0)(train_cell)
+        pending = {
+            task.options(num_cpus=need["CPU"], num_gpus=need["GPU"]).remote(c): c
+            for c, need in zip(configs, needs, strict=True)
+        }
         while pending:
             (done,), _ = ray.wait(list(pending), num_returns=1)
             try:
                 outcome = ray.get(done)
-            except Exception as error:  # the task's worker died
-                outcome = Outcome(f"{type(error).__name__}: {error}", float("nan"))
+            except ray.exceptions.RayError as error:  # the task's worker died (killed, out of memory)
+                outcome = Outcome(one_line(error), float("nan"))
             report(pending.pop(done), outcome)
     finally:
         ray.shutdown()
@@ -331,7 +388,8 @@ def plot_curves(results: Sequence[CellResult], out: Path) -> list[Path]:
             ax.set(xlabel="environment steps", ylabel=title)
             ax.grid(alpha=0.3)
         axes[0].set_ylim(-0.05, 1.05)
-        axes[0].legend(loc="best", fontsize="small")
+        if axes[0].get_legend_handles_labels()[0]:  # no line when no seed of the panel logged yet
+            axes[0].legend(loc="best", fontsize="small")
         path = out / f"{task}-f{feedback}.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)
@@ -394,7 +452,7 @@ def _check(config: ExperimentConfig) -> None:
     for task in config.tasks:
         check_task(task)
     if config.ray_address is not None and importlib.util.find_spec("ray") is None:
-        raise RayMissingError("--ray-address needs Ray: pip install 'rune-hitl[ray]'")
+        raise RayClusterError("--ray-address needs Ray: pip install 'rune-hitl[ray]'")
     if config.workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {config.workers}")
     if config.base.teacher == "human":
@@ -454,7 +512,7 @@ def experiment_main(config: ExperimentConfig) -> int:
     try:
         _check(config)
         failures = 0 if config.summary_only else _train(config)
-    except (UnknownTaskError, ConfigError, RayMissingError) as error:
+    except (UnknownTaskError, ConfigError, RayClusterError) as error:
         print(f"rune experiment: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,8 +1,9 @@
-"""`rune experiment`: a tiny grid end to end on local workers, resumability, and the summary maths."""
+"""`rune experiment`: a tiny grid end to end on local workers and on Ray, resumability, the summary maths."""
 
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -12,7 +13,9 @@ from rune.experiment import (
     Cell,
     CellResult,
     ExperimentConfig,
+    RayClusterError,
     cell_state,
+    check_fits,
     experiment_main,
     grid,
     mean_std,
@@ -37,22 +40,50 @@ def _grid(out: Path, **options: object) -> ExperimentConfig:
     return ExperimentConfig(**{**defaults, **options})  # type: ignore[arg-type]
 
 
-def test_two_cell_grid_runs_on_local_workers_then_skips_finished_cells(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+RUNNERS = [
+    pytest.param(None, id="local-workers"),
+    pytest.param(
+        "local",
+        id="ray",
+        marks=pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed"),
+    ),
+]
+"""Where the cells run: `--ray-address` unset (spawned local workers), or a local Ray instance."""
+
+
+@pytest.mark.parametrize("ray_address", RUNNERS)
+def test_two_cell_grid_runs_then_skips_finished_cells(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], ray_address: str | None
 ) -> None:
-    config = _grid(tmp_path)
+    config = _grid(tmp_path, ray_address=ray_address)
     assert experiment_main(config) == 0
     first = capsys.readouterr().out
     assert "2 runs to train" in first
     for method in ("rune", "pebble"):
         run_dir = tmp_path / "reach-v3" / f"{method}-f15-s0"
         assert "\n400,eval/success_rate," in (run_dir / "metrics.csv").read_text()
+        assert cell_state(run_dir) == "finished"
     summary = (tmp_path / "summary.md").read_text()
     assert "| reach-v3 | 15 | PEBBLE + RUNE |" in summary and "| reach-v3 | 15 | PEBBLE |" in summary
     assert "1/1 |" in summary and "![reach-v3-f15](curves/reach-v3-f15.png)" in summary
     assert (tmp_path / "curves" / "reach-v3-f15.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert experiment_main(config) == 0
     assert "0 runs to train, 2 already finished" in capsys.readouterr().out
+
+
+def test_a_failing_cell_on_ray_is_reported_and_summarised_as_unfinished(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("ray")
+    run_dir = tmp_path / "reach-v3" / "pebble-f15-s0"
+    with Store.open(run_dir) as store:
+        store.create_run(run_dir.name, {})
+    (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")  # so the cell resumes, and fails
+    assert experiment_main(_grid(tmp_path, methods=("pebble",), ray_address="local")) == 1
+    out, err = capsys.readouterr()
+    assert "[1/1] reach-v3/pebble-f15-s0 failed: " in out
+    assert "| reach-v3 | 15 | PEBBLE | – | – | 0/1 |" in out
+    assert "1 runs failed" in err
 
 
 def test_grid_cells_name_their_run_directories() -> None:
@@ -106,18 +137,19 @@ def test_bad_grids_fail_before_training_with_one_line(
     assert not (tmp_path / "reach-v3").exists()
 
 
-def test_missing_ray_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        assert experiment_main(_grid(tmp_path, ray_address="local")) == 2
-        assert "pip install 'rune-hitl[ray]'" in capsys.readouterr().err
-    else:
-        pytest.skip("ray is installed")
+def test_missing_ray_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None if name == "ray" else find_spec(name))
+    assert experiment_main(_grid(tmp_path, ray_address="local")) == 2
+    assert "pip install 'rune-hitl[ray]'" in capsys.readouterr().err
 
 
-def test_grid_on_a_local_ray_instance(tmp_path: Path) -> None:
-    pytest.importorskip("ray")
-    config = _grid(tmp_path, methods=("pebble",), ray_address="local")
-    assert experiment_main(config) == 0
-    assert (tmp_path / "summary.md").exists()
+def test_a_run_no_ray_node_can_hold_is_refused_rather_than_left_pending() -> None:
+    check_fits({"CPU": 2.0, "GPU": 0.0}, [{"CPU": 1.0}, {"CPU": 2.0}])
+    check_fits({"CPU": 1.0, "GPU": 1.0}, [{"CPU": 8.0}, {"CPU": 1.0, "GPU": 1.0}])
+    with pytest.raises(RayClusterError, match=r"4 CPU, which no node .*the largest: 2 CPU, 0 GPU"):
+        check_fits({"CPU": 4.0, "GPU": 0.0}, [{"CPU": 2.0}])
+    with pytest.raises(RayClusterError, match=r"give --base.device cpu$"):
+        check_fits({"CPU": 1.0, "GPU": 1.0}, [{"CPU": 2.0}])
