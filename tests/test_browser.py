@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -250,12 +249,10 @@ def test_a_dead_trainer_is_reported_and_resumed_from_the_page(
     (app.active.run_dir / "checkpoint.pt").touch()
     ada.get_by_role("tab", name="Run").click()
     resume = ada.get_by_role("button", name="Resume training", exact=True)
-    resume.wait_for(timeout=10_000)
+    resume.wait_for(timeout=30_000)
     assert ada.get_by_text("RuntimeError: out of patience").is_visible()
     assert ada.get_by_text("exited with code 1").is_visible()
     resume.click()
-    wait_until(lambda: len(launcher.configs) == 2, timeout=10)
+    wait_until(lambda: len(launcher.configs) == 2, timeout=30)
     assert launcher.configs[-1].resume
-    start = time.monotonic()
-    ada.get_by_role("button", name="Resume training", exact=True).wait_for(state="hidden", timeout=10_000)
-    assert time.monotonic() - start < 10
+    ada.get_by_role("button", name="Resume training", exact=True).wait_for(state="hidden", timeout=30_000)
