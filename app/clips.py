@@ -35,14 +35,15 @@ class OpenQueries:
 
     Queries are found by id: ids count up from 1 and queries are never deleted, so probing the
     id after the last one seen finds the new ones with the store's public reads. A pending query
-    of a session older than the latest is dropped: the trainer closes a session before it opens
-    the next, and a closed session's queries are never handed out again.
+    of a closed session is dropped (its clip would never be shown), and so is one of a session
+    older than the latest: the trainer closes a session before it opens the next.
     """
 
     def __init__(self, store: Store, run_id: str) -> None:
         self.store, self.run_id = store, run_id
         self._next_id = 1
         self._open: dict[int, Query] = {}
+        self._closed: set[int] = set()  # sessions seen closed: closing is for good
 
     def refresh(self) -> list[Query]:
         """Pick up new queries, drop answered and stale ones; the rest in claim order."""
@@ -57,12 +58,19 @@ class OpenQueries:
         latest = self.store.last_session(self.run_id)
         for query_id in list(self._open):
             query = self.store.get_query(query_id)
-            stale = query.status == "pending" and latest is not None and query.session < latest
+            stale = query.status == "pending" and (
+                (latest is not None and query.session < latest) or self._is_closed(query.session)
+            )
             if query.status == "answered" or stale:
                 del self._open[query_id]
             else:
                 self._open[query_id] = query
         return sorted(self._open.values(), key=lambda q: (q.session, -q.score, q.id))
+
+    def _is_closed(self, session: int) -> bool:
+        if session not in self._closed and self.store.session_closed(self.run_id, session):
+            self._closed.add(session)
+        return session in self._closed
 
 
 def wanted(open_queries: list[Query], have: Callable[[int], bool], prerender: int) -> list[Query]:

@@ -313,6 +313,9 @@ def test_open_queries_follow_claim_order_and_drop_answered_and_stale_ones(tmp_pa
         assert [(q.id, q.status) for q in feed.refresh()] == [(1, "leased"), (3, "pending")]
         store.release("tab")  # a closed session's pending query is never handed out again
         assert [q.id for q in feed.refresh()] == [3]
+        assert not store.session_closed("run", 1)
+        store.close_session("run", 1)  # closed before its pairs were answered, and no session after it
+        assert store.session_closed("run", 1) and feed.refresh() == []
 
 
 def test_clip_worker_keeps_the_next_pairs_rendered_ahead(tmp_path: Path, segments: list[Segment]) -> None:

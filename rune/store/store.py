@@ -364,6 +364,11 @@ class Store:
                 [run_id, session, now, now],
             )
 
+    def session_closed(self, run_id: str, session: int) -> bool:
+        """Whether the session has ended (its pending queries are never handed out again)."""
+        row = self._one("SELECT closed_at FROM sessions WHERE run_id = ? AND session = ?", [run_id, session])
+        return row is not None and row["closed_at"] is not None
+
     def last_session(self, run_id: str) -> int | None:
         """The highest session number the run has used, or None before its first."""
         row = self._one("SELECT max(session) AS last FROM sessions WHERE run_id = ?", [run_id])
