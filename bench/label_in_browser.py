@@ -9,8 +9,9 @@ app in headless Chromium, types a name and then labels every pair the app shows 
 label goes through the page, the viser server and the store, as a person's would.
 
 Written to `--out`: `labels.csv` (per label: query id, choice, seconds the pair was on screen
-before the click, seconds from the click to the next pair), `metrics.csv` (the run's own),
-screenshots of the labelling and progress views along the way, and `summary.md`.
+before the click, seconds from the click to what came next, and what that was: the next pair's
+clip, or the notice that nothing is pending until the trainer asks again), `metrics.csv` (the
+run's own), screenshots of the labelling and progress views along the way, and `summary.md`.
 """
 
 from __future__ import annotations
@@ -34,7 +35,13 @@ CHROMIUM_ARGS = [
     "--no-sandbox", "--disable-background-networking", "--disable-component-update", "--no-first-run",
 ]  # fmt: skip
 NAME_INPUT = "xpath=//label[text()='Your name']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
-SHOWN = "document.querySelector('.rune-pair video') !== null"
+NEXT = """(() => {
+  const pair = document.querySelector('.rune-pair[data-query-id]');
+  if (pair && pair.dataset.queryId !== '%d' && pair.querySelector('video, img')) return 'clip';
+  const notice = document.querySelector('.rune-notice');
+  return notice && !notice.dataset.queryId ? 'nothing pending' : false;
+})()"""
+"""What follows a click on query %d: the next pair's clip, the idle notice, or not yet (false)."""
 BUTTONS = {
     "left": "Left is better", "right": "Right is better", "equal": "Equally good", "skip": "Can't tell",
 }  # fmt: skip
@@ -74,7 +81,7 @@ def main() -> None:
         shutil.rmtree(run_dir)
     out.mkdir(parents=True, exist_ok=True)
     teacher = make_teacher("oracle", rng=np.random.default_rng(0), episode_length=500)
-    rows: list[tuple[int, str, float, float]] = []
+    rows: list[tuple[int, str, float, float, str]] = []
     start = time.monotonic()
     serve, url, run_id = start_serve(out, args.port, args.serve_options)
     try:
@@ -106,13 +113,9 @@ def main() -> None:
                 looked = time.monotonic() - shown_at
                 clicked = time.monotonic()
                 page.get_by_role("button", name=BUTTONS[choice], exact=True).click()
-                page.wait_for_function(
-                    f"(document.querySelector('[data-query-id]') || {{dataset: {{}}}}).dataset.queryId"
-                    f" !== '{query_id}'",
-                    timeout=3_600_000,
-                )
+                after = page.wait_for_function(NEXT % query_id, timeout=600_000).json_value()
                 shown_at = time.monotonic()
-                rows.append((query_id, choice, looked, shown_at - clicked))
+                rows.append((query_id, choice, looked, shown_at - clicked, after))
                 if len(rows) % args.screenshot_every == 1:
                     page.screenshot(path=str(out / f"labelling-{len(rows):04d}.png"))
                     print(f"{len(rows)} labels after {time.monotonic() - start:.0f} s", flush=True)
@@ -126,10 +129,12 @@ def main() -> None:
     write_results(out, run_dir, rows, wall)
 
 
-def write_results(out: Path, run_dir: Path, rows: list[tuple[int, str, float, float]], wall: float) -> None:
+def write_results(
+    out: Path, run_dir: Path, rows: list[tuple[int, str, float, float, str]], wall: float
+) -> None:
     with (out / "labels.csv").open("w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["query", "choice", "seconds_on_screen", "seconds_click_to_next"])
+        writer.writerow(["query", "choice", "seconds_on_screen", "seconds_click_to_next", "next"])
         writer.writerows(rows)
     shutil.copy(run_dir / "metrics.csv", out / "metrics.csv")
     with Store.open(run_dir) as store:
@@ -139,13 +144,15 @@ def write_results(out: Path, run_dir: Path, rows: list[tuple[int, str, float, fl
             (step, values["eval/success_rate"], values["eval/return"])
             for step, values in sorted(_eval_rows(out / "metrics.csv").items())
         ]
-    waits = np.array([r[3] for r in rows]) if rows else np.zeros(1)
+    waits = np.array([r[3] for r in rows if r[4] == "clip"] or [np.nan])
+    idle = sum(r[4] != "clip" for r in rows)
     lines = [
         "# A whole run labelled in the browser",
         "",
         f"{len(rows)} labels clicked in Chromium, {stored} in the store; {wall / 60:.0f} min in all.",
-        f"Click to next pair: median {np.median(waits):.2f} s, 95th percentile"
-        f" {np.percentile(waits, 95):.2f} s (this includes waiting for the trainer between sessions).",
+        f"Click to the next pair's clip on screen: median {np.median(waits):.2f} s, 95th percentile"
+        f" {np.percentile(waits, 95):.2f} s, over the {len(waits)} labels that had a next pair; after"
+        f" the other {idle} the page said nothing was pending until the trainer's next session.",
         "",
         "| env steps | eval success rate | eval return |",
         "| --- | --- | --- |",
