@@ -49,14 +49,11 @@ class StackedMLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Apply every member: `(n, B, in)` or shared `(B, in)` to `(n, B, out)`."""
+        if x.dim() == 2:
+            x = x.expand(self.n, *x.shape)  # a view: every member reads the same rows
         last = len(self.weights) - 1
         for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
-            if x.dim() == 2:
-                # Shared input: one (B, in) x (in, n*out) matmul instead of n copies of the input.
-                w = weight.permute(1, 0, 2).reshape(weight.shape[1], -1)
-                x = (x @ w).view(x.shape[0], self.n, -1).transpose(0, 1) + bias
-            else:
-                x = torch.baddbmm(bias, x, weight)
+            x = torch.baddbmm(bias, x, weight)
             if i < last:
                 x = self._act(x)
         return x
