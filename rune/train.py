@@ -99,8 +99,8 @@ PAUSE_POLL_SECONDS = 0.5
 class RunLoop(Generic[AgentT]):
     """What every algorithm's loop shares: phases, checkpoints, feedback sessions, evaluation.
 
-    A subclass builds the attributes below in its `__init__` and supplies `learned_from_session`
-    (what the agent does once the reward model has learnt from a session).
+    A subclass's `__init__` calls `open_run`, builds the other attributes below and supplies
+    `learned_from_session` (what the agent does once the reward model has learnt from a session).
     """
 
     config: TrainConfig
@@ -109,6 +109,7 @@ class RunLoop(Generic[AgentT]):
     run_dir: Path
     device: torch.device
     rng: np.random.Generator
+    env: MetaWorldEnv
     eval_env: MetaWorldEnv
     buffer: ReplayBuffer
     agent: AgentT
@@ -120,6 +121,16 @@ class RunLoop(Generic[AgentT]):
     progress: Progress
     coverage: Coverage | None
     phase: Phase | None
+
+    def open_run(self, config: TrainConfig, store: Store, run_id: str) -> None:
+        """The attributes every loop starts from: the run, its seeded generator and its environments."""
+        self.config, self.store, self.run_id = config, store, run_id
+        self.run_dir = config.resolved_run_dir()
+        self.device = torch.device(config.device)
+        self.rng = np.random.default_rng(config.seed)
+        limit = config.max_episode_steps
+        self.env = MetaWorldEnv(config.task, seed=config.seed, max_episode_steps=limit)
+        self.eval_env = MetaWorldEnv(config.task, seed=config.seed + 10_000, max_episode_steps=limit)
 
     def set_phase(self, phase: Phase) -> None:
         """Record a phase change (the app shows it)."""
@@ -229,13 +240,7 @@ class Trainer(RunLoop[SAC]):
     """Runs one PEBBLE/RUNE run to its step budget; one method per phase of Algorithm 1."""
 
     def __init__(self, config: TrainConfig, store: Store, run_id: str, labeller: Labeller | None) -> None:
-        self.config, self.store, self.run_id = config, store, run_id
-        self.run_dir = config.resolved_run_dir()
-        self.device = torch.device(config.device)
-        self.rng = np.random.default_rng(config.seed)
-        limit = config.max_episode_steps
-        self.env = MetaWorldEnv(config.task, seed=config.seed, max_episode_steps=limit)
-        self.eval_env = MetaWorldEnv(config.task, seed=config.seed + 10_000, max_episode_steps=limit)
+        self.open_run(config, store, run_id)
         obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
         spec = BufferSpec(config.steps, obs_dim, act_dim, self.env.physics_dim)
         self.buffer = ReplayBuffer(spec)

@@ -27,7 +27,6 @@ import torch
 from rune.buffer import BufferSpec, ReplayBuffer
 from rune.collect import Collector
 from rune.config import PPO_METHODS, ConfigError, TrainConfig
-from rune.envs import MetaWorldEnv
 from rune.epic import coverage_from_random_policy
 from rune.feedback import FeedbackLoop
 from rune.intrinsic import ExponentialDecay, StateEntropyReward
@@ -66,13 +65,7 @@ class PPOTrainer(RunLoop[PPO]):
     def __init__(self, config: TrainConfig, store: Store, run_id: str, labeller: Labeller | None) -> None:
         if config.method not in PPO_METHODS:  # `validate` says so first; this guards direct use
             raise ConfigError(f"PrefPPO runs --method {' or '.join(PPO_METHODS)}, not {config.method}")
-        self.config, self.store, self.run_id = config, store, run_id
-        self.run_dir = config.resolved_run_dir()
-        self.device = torch.device(config.device)
-        self.rng = np.random.default_rng(config.seed)
-        episode = config.max_episode_steps
-        self.env = MetaWorldEnv(config.task, seed=config.seed, max_episode_steps=episode)
-        self.eval_env = MetaWorldEnv(config.task, seed=config.seed + 10_000, max_episode_steps=episode)
+        self.open_run(config, store, run_id)
         obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
         capacity = max(config.candidate_episodes * config.max_episode_steps, config.ppo.rollout_steps)
         self.buffer = ReplayBuffer(BufferSpec(capacity, obs_dim, act_dim, self.env.physics_dim))
