@@ -114,14 +114,20 @@ def make_run(run_dir: Path, queries: int) -> tuple[TrainConfig, list[int]]:
     return config, ids
 
 
-def open_tab(browser: Any, url: str) -> Any:
+def start_labelling(browser: Any, url: str, name: str, timeout: float = 60.0) -> Any:
+    """A new 1280x800 tab on the app, labelling as `name`."""
     page = browser.new_context(viewport={"width": 1280, "height": 800}).new_page()
     page.goto(url)
-    page.get_by_role("button", name="Start labelling", exact=True).wait_for(timeout=60_000)
-    page.locator(NAME_INPUT).fill("bench")
+    page.get_by_role("button", name="Start labelling", exact=True).wait_for(timeout=timeout * 1000)
+    page.locator(NAME_INPUT).fill(name)
     page.locator(NAME_INPUT).blur()
-    page.wait_for_timeout(300)
+    page.wait_for_timeout(300)  # the typed name reaches the server before the click does
     page.get_by_role("button", name="Start labelling", exact=True).click()
+    return page
+
+
+def open_tab(browser: Any, url: str) -> Any:
+    page = start_labelling(browser, url, "bench")
     page.wait_for_function("document.querySelector('.rune-pair video') !== null", timeout=60_000)
     return page
 

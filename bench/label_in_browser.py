@@ -27,14 +27,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_app import CHROMIUM_ARGS, start_labelling  # bench/ is on the path of a bench script
 
 from rune.store import Store
 from teachers import make_teacher
 
-CHROMIUM_ARGS = [
-    "--no-sandbox", "--disable-background-networking", "--disable-component-update", "--no-first-run",
-]  # fmt: skip
-NAME_INPUT = "xpath=//label[text()='Your name']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
 NEXT = """(() => {
   const pair = document.querySelector('.rune-pair[data-query-id]');
   if (pair && pair.dataset.queryId !== '%d' && pair.querySelector('video, img')) return 'clip';
@@ -87,13 +84,7 @@ def main() -> None:
     try:
         with sync_playwright() as playwright, Store.open(run_dir) as store:
             browser = playwright.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
-            page = browser.new_context(viewport={"width": 1280, "height": 800}).new_page()
-            page.goto(url)
-            page.get_by_role("button", name="Start labelling", exact=True).wait_for(timeout=120_000)
-            page.locator(NAME_INPUT).fill("oracle in the browser")
-            page.locator(NAME_INPUT).blur()
-            page.wait_for_timeout(300)
-            page.get_by_role("button", name="Start labelling", exact=True).click()
+            page = start_labelling(browser, url, "oracle in the browser", timeout=120)
             close = page.locator(".mantine-Notification-closeButton")  # headless Chromium's WebGL notice
             if close.count():
                 close.first.click()
