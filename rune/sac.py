@@ -16,7 +16,8 @@ from torch import nn
 
 from rune.nets import StackedMLP
 
-LOG_2 = math.log(2.0)
+LOG_NORMAL_AND_SQUASH = 0.5 * math.log(2 * math.pi) + 2 * math.log(2.0)
+"""The constant part, per action dimension, of minus a squashed Gaussian's log-density."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,31 +104,33 @@ class Actor(nn.Module):
         self.log_std_max = config.log_std_max
 
     def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Pre-squash mean and std for a batch of observations."""
+        """Pre-squash mean and log std for a batch of observations."""
         mean, log_std = self.net(obs)[0].chunk(2, dim=-1)
         # Soft bounds keep gradients alive at the edges (as pytorch_sac does).
         log_std = torch.tanh(log_std)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1)
-        return mean, log_std.exp()
+        return mean, log_std
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised action sample and its log-probability, (B, act_dim) and (B,)."""
-        mean, std = self.distribution(obs)
+        mean, log_std = self.distribution(obs)
         noise = torch.randn(mean.shape, generator=generator, device=mean.device)
-        u = mean + std * noise
-        log_prob = (-0.5 * noise.pow(2) - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
-        # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), numerically stable.
-        log_prob = log_prob - (2 * (LOG_2 - u - nn.functional.softplus(-2 * u))).sum(-1)
-        return torch.tanh(u), log_prob
+        u = torch.addcmul(mean, log_std.exp(), noise)
+        # log pi = log N(u; mean, std) - log|d tanh(u)/du|, where log|d tanh(u)/du| is
+        # 2 (log 2 - u - softplus(-2u)) in its numerically stable form; with v = -2u the terms
+        # that depend on the sample are log std + noise^2 / 2 + v - 2 softplus(v).
+        v = -2 * u
+        per_dim = log_std + 0.5 * noise.square() + torch.add(v, nn.functional.softplus(v), alpha=-2)
+        return torch.tanh(u), -per_dim.sum(-1) - mean.shape[-1] * LOG_NORMAL_AND_SQUASH
 
     def act(self, obs: torch.Tensor, generator: torch.Generator | None, deterministic: bool) -> torch.Tensor:
         """Actions for acting in the environment, without gradients."""
         with torch.no_grad():
-            mean, std = self.distribution(obs)
+            mean, log_std = self.distribution(obs)
             if deterministic or generator is None:
                 return torch.tanh(mean)
             noise = torch.randn(mean.shape, generator=generator, device=mean.device)
-            return torch.tanh(mean + std * noise)
+            return torch.tanh(torch.addcmul(mean, log_std.exp(), noise))
 
 
 class SAC:

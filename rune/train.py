@@ -29,6 +29,7 @@ from rune.epic import Coverage, coverage_from_random_policy, epic_distance_to_tr
 from rune.feedback import FeedbackLoop, reward_metrics
 from rune.intrinsic import ExponentialDecay, IntrinsicReward, StateEntropyReward, make_intrinsic
 from rune.reward_model import RewardEnsemble
+from rune.runtime import retain_freed_memory
 from rune.sac import SAC
 from rune.store import Store, StoreError
 
@@ -442,6 +443,7 @@ def run_training(
     run_dir.mkdir(parents=True, exist_ok=True)
     if config.threads:
         torch.set_num_threads(config.threads)
+    retain_freed_memory()
     with Store.open(run_dir) as store:
         run_id = _open_run(config, store)
         try:

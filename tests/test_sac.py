@@ -63,8 +63,23 @@ def test_actions_are_bounded_and_log_std_respects_its_bounds() -> None:
     obs = torch.randn(256, 5) * 100
     actions = agent.act(obs)
     assert actions.abs().max() <= 1.0
-    _, std = agent.actor.distribution(obs)
-    assert std.log().min() >= SMALL.log_std_min - 1e-5 and std.log().max() <= SMALL.log_std_max + 1e-5
+    _, log_std = agent.actor.distribution(obs)
+    assert log_std.min() >= SMALL.log_std_min - 1e-5 and log_std.max() <= SMALL.log_std_max + 1e-5
+
+
+def test_log_prob_is_the_squashed_gaussian_density() -> None:
+    agent = _agent()
+    obs = torch.randn(64, 5)
+    action, log_prob = agent.actor.sample(obs, torch.Generator().manual_seed(0))
+    mean, log_std = agent.actor.distribution(obs)
+    squashed = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mean, log_std.exp()), [torch.distributions.TanhTransform()]
+    )
+    # Away from the edges, where float32 tanh is invertible enough for torch's reference.
+    inside = action.abs().amax(-1) < 0.99
+    expected = squashed.log_prob(action).sum(-1)
+    torch.testing.assert_close(log_prob[inside], expected[inside], rtol=1e-4, atol=1e-3)
+    assert inside.sum() > 32
 
 
 def test_checkpoint_round_trip_continues_identically(tmp_path) -> None:
