@@ -1,16 +1,22 @@
 """SAC speed at the paper's MetaWorld size, side by side with Stable-Baselines3 in one run.
 
-    .venv/bin/python bench/bench_sac.py [--updates 200] [--loop-steps 1000]
+    .venv/bin/python bench/bench_sac.py [--updates 200] [--loop-steps 1000] [--processes 3]
 
 Rows: the arithmetic floor (FLOPs of one update at the measured large-matmul rate), one update of
 ours and of SB3 on a fixed replay buffer, and env steps per second of a training loop with one
 update per step on door-open-v3 (ours: `Collector` + `SAC`; SB3: `SAC.learn` on the same env).
+
+The update is timed in several fresh processes, alternating ours and SB3's: on some machines a
+process's speed depends on where its memory happens to be mapped (10-15% between processes here).
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
+import statistics
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -18,6 +24,7 @@ import torch
 from rune.buffer import BufferSpec, ReplayBuffer
 from rune.collect import Collector
 from rune.envs import MetaWorldEnv
+from rune.runtime import retain_freed_memory
 from rune.sac import SAC, SACConfig
 
 OBS, ACT, BATCH, HIDDEN = 39, 4, 512, 256
@@ -34,8 +41,12 @@ def matmul_gflops() -> float:
     return 2 * 2048**3 * n / (time.perf_counter() - start) / 1e9
 
 
-def update_gflop() -> float:
-    """FLOPs of one SAC update: target (actor + 2 critics forward), critic fwd+bwd, actor fwd+bwd."""
+def update_gflop(critic_weight_grads_in_actor_step: bool) -> float:
+    """FLOPs of one SAC update: target (actor + 2 critics forward), critic fwd+bwd, actor fwd+bwd.
+
+    The actor's step needs the critics' gradient with respect to the action only; a plain
+    implementation also computes their weight gradients there (the issue's 2.6 GFLOP).
+    """
 
     def mlp(inp: int, out: int) -> float:
         return 2 * BATCH * (inp * HIDDEN + 2 * HIDDEN * HIDDEN + HIDDEN * out)
@@ -43,7 +54,8 @@ def update_gflop() -> float:
     actor, critic = mlp(OBS, 2 * ACT), mlp(OBS + ACT, 1)
     target = actor + 2 * critic
     critic_step = 3 * 2 * critic  # forward + backward (inputs and weights)
-    actor_step = 3 * actor + 2 * critic + 2 * critic  # critic forward, input-only backward
+    critic_backward_in_actor_step = (2 if critic_weight_grads_in_actor_step else 1) * 2 * critic
+    actor_step = 3 * actor + 2 * critic + critic_backward_in_actor_step
     return (target + critic_step + actor_step) / 1e9
 
 
@@ -57,6 +69,8 @@ def filled_buffer(n: int) -> ReplayBuffer:
 
 
 def ours_update_ms(updates: int) -> float:
+    torch.set_num_threads(2)
+    retain_freed_memory()  # as `rune train` does
     agent = SAC(OBS, ACT, SACConfig(), torch.device("cpu"), seed=0)
     buffer, rng = filled_buffer(10_000), np.random.default_rng(0)
     for _ in range(10):
@@ -78,6 +92,7 @@ def sb3_model(env: object) -> object:
 
 
 def sb3_update_ms(updates: int) -> float:
+    torch.set_num_threads(2)
     import gymnasium as gym
     import metaworld  # noqa: F401  (registers the Meta-World environments)
 
@@ -115,23 +130,40 @@ def sb3_loop_steps_per_s(steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def in_fresh_process(fn: Callable[[int], float], arg: int) -> float:
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        return pool.apply(fn, (arg,))
+
+
+def spread(values: list[float]) -> str:
+    return f"{statistics.median(values):.1f} (runs {min(values):.1f}-{max(values):.1f})"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=200)
     parser.add_argument("--loop-steps", type=int, default=1000)
+    parser.add_argument("--processes", type=int, default=3, help="fresh processes timing the update")
     args = parser.parse_args()
     torch.set_num_threads(2)
     gflops = matmul_gflops()
-    floor_ms = update_gflop() / gflops * 1e3
-    ours, sb3 = ours_update_ms(args.updates), sb3_update_ms(args.updates)
+    ours, sb3 = [], []
+    for _ in range(args.processes):
+        ours.append(in_fresh_process(ours_update_ms, args.updates))
+        sb3.append(in_fresh_process(sb3_update_ms, args.updates))
+    retain_freed_memory()
     loop_ours, loop_sb3 = ours_loop_steps_per_s(args.loop_steps), sb3_loop_steps_per_s(args.loop_steps)
-    print(f"large matmul: {gflops:.0f} GFLOP/s; one update: {update_gflop():.2f} GFLOP")
+    needed, plain = update_gflop(False), update_gflop(True)
+    print(f"large matmul: {gflops:.0f} GFLOP/s; one update: {needed:.2f} GFLOP ({plain:.2f} done plainly)")
     print("| measure | ours | SB3 | ratio |")
     print("| --- | --- | --- | --- |")
-    print(f"| arithmetic floor, ms/update | {floor_ms:.1f} | | |")
-    update_row = f"{ours:.1f} ({ours / floor_ms:.2f}x floor) | {sb3:.1f} | {sb3 / ours:.1f}x faster"
-    print(f"| SAC update, ms | {update_row} |")
-    print(f"| training loop, env steps/s | {loop_ours:.1f} | {loop_sb3:.1f} | {loop_ours / loop_sb3:.1f}x |")
+    for name, gflop in (("needed", needed), ("plain", plain)):
+        floor_ms = gflop / gflops * 1e3
+        ratio = statistics.median(ours) / floor_ms
+        print(f"| arithmetic floor ({name}, {gflop:.2f} GFLOP), ms | {floor_ms:.1f} | | ours {ratio:.2f}x |")
+    faster = statistics.median(sb3) / statistics.median(ours)
+    print(f"| SAC update, ms, median of {args.processes} | {spread(ours)} | {spread(sb3)} | {faster:.2f}x |")
+    print(f"| training loop, env steps/s | {loop_ours:.1f} | {loop_sb3:.1f} | {loop_ours / loop_sb3:.2f}x |")
 
 
 if __name__ == "__main__":
