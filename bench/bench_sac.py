@@ -35,10 +35,13 @@ def matmul_gflops() -> float:
     a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
     for _ in range(3):
         a @ b
-    n, start = 20, time.perf_counter()
-    for _ in range(n):
-        a @ b
-    return 2 * 2048**3 * n / (time.perf_counter() - start) / 1e9
+    best = float("inf")
+    for _ in range(5):  # the fastest round: the ceiling, not the machine's noise
+        n, start = 10, time.perf_counter()
+        for _ in range(n):
+            a @ b
+        best = min(best, (time.perf_counter() - start) / n)
+    return 2 * 2048**3 / best / 1e9
 
 
 def update_gflop(critic_weight_grads_in_actor_step: bool) -> float:
