@@ -73,7 +73,7 @@ def filled_buffer(n: int) -> ReplayBuffer:
 
 def ours_update_ms(updates: int) -> float:
     torch.set_num_threads(2)
-    retain_freed_memory()  # as `rune train` does
+    retain_freed_memory()  # as `rune train` does; SB3 gets it too, so the code is what differs
     agent = SAC(OBS, ACT, SACConfig(), torch.device("cpu"), seed=0)
     buffer, rng = filled_buffer(10_000), np.random.default_rng(0)
     for _ in range(10):
@@ -96,6 +96,7 @@ def sb3_model(env: object) -> object:
 
 def sb3_update_ms(updates: int) -> float:
     torch.set_num_threads(2)
+    retain_freed_memory()
     import gymnasium as gym
     import metaworld  # noqa: F401  (registers the Meta-World environments)
 
