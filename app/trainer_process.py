@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import signal
+import threading
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Protocol
@@ -40,6 +41,12 @@ def train_in_child(config: TrainConfig) -> None:
     # Ctrl-C in the terminal reaches the whole process group; the server decides when the
     # trainer stops, so an interrupted `rune serve` does not mark its run failed.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # tqdm guards its bars with a multiprocessing lock, a named semaphore, even when disabled. The
+    # server ends this process with SIGTERM, which skips the lock's cleanup, and at exit Python
+    # then warns of a leaked semaphore in the server's terminal. Nothing here shares a terminal.
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
     from rune.render import select_backend
 
     select_backend()  # before anything imports mujoco: a scripted teacher may render
