@@ -58,13 +58,12 @@ def main() -> None:
         else:
             action = agent.act(torch.as_tensor(obs, dtype=torch.float32)).numpy()
         next_obs, reward, terminated, truncated, _ = env.step(2.0 * action)
-        buffer.add(obs, action, next_obs, float(reward), terminated, truncated, np.zeros(1), 0, step,
-                   ext_reward=float(reward))  # fmt: skip
+        buffer.add(obs, action, next_obs, float(reward), terminated, truncated, np.zeros(1), 0, step)
         obs = next_obs
         if terminated or truncated:
             obs, _ = env.reset()
         if step > 1000:
-            agent.update(buffer.sample(config.batch_size, rng, agent.device))
+            agent.update(buffer.sample(config.batch_size, rng, agent.device, task_reward=True))
         if step % args.eval_every == 0:
             print(
                 f"| {step} | {evaluate(agent, 5, seed=100):.0f} | {time.perf_counter() - start:.0f} |",

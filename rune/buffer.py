@@ -35,12 +35,18 @@ class ReplayBuffer:
 
     Storage index `i` in `[0, size)` is a slot, not an age: `relabel` and sampling work on slots,
     so they stay correct after the ring wraps. A million MetaWorld transitions take about 0.5 GB.
+
+    Every slot records which reward model labelled it (`reward_version`, `UNLABELLED` until one
+    has): `relabel` writes the whole buffer, `label_new` the transitions added since, so a loop
+    that calls `label_new` before sampling never learns from a reward nobody computed.
     """
 
     FIELDS = (
         "obs", "act", "next_obs", "terminated", "truncated", "true_reward",
-        "ext_reward", "int_reward", "physics", "episode", "step",
+        "ext_reward", "int_reward", "reward_version", "physics", "episode", "step",
     )  # fmt: skip
+    UNLABELLED = -1
+    """`reward_version` of a slot no reward model has labelled."""
 
     def __init__(self, spec: BufferSpec) -> None:
         n = spec.capacity
@@ -53,6 +59,7 @@ class ReplayBuffer:
         self.true_reward = np.zeros(n, np.float32)
         self.ext_reward = np.zeros(n, np.float32)
         self.int_reward = np.zeros(n, np.float32)
+        self.reward_version = np.full(n, self.UNLABELLED, np.int32)
         self.physics = np.zeros((n, spec.physics_dim), np.float64)
         self.episode = np.full(n, -1, np.int64)
         self.step = np.zeros(n, np.int32)
@@ -60,6 +67,8 @@ class ReplayBuffer:
         self.cursor = 0
         self.size = 0
         self.total_added = 0
+        self.labelled_until = 0
+        """`total_added` when `relabel` or `label_new` last ran: later transitions are unlabelled."""
 
     def add(
         self,
@@ -72,14 +81,12 @@ class ReplayBuffer:
         physics: np.ndarray,
         episode: int,
         step: int,
-        ext_reward: float = 0.0,
-        int_reward: float = 0.0,
     ) -> int:
-        """Store one transition; `physics` is the state before `act`. Returns its slot."""
+        """Store one transition, unlabelled; `physics` is the state before `act`. Returns its slot."""
         i = self.cursor
         self.obs[i], self.act[i], self.next_obs[i] = obs, act, next_obs
         self.true_reward[i], self.terminated[i], self.truncated[i] = true_reward, terminated, truncated
-        self.ext_reward[i], self.int_reward[i] = ext_reward, int_reward
+        self.ext_reward[i], self.int_reward[i], self.reward_version[i] = 0.0, 0.0, self.UNLABELLED
         self.physics[i], self.episode[i], self.step[i] = physics, episode, step
         self.cursor = (i + 1) % self.spec.capacity
         self.size = min(self.size + 1, self.spec.capacity)
@@ -97,7 +104,10 @@ class ReplayBuffer:
         self, batch_size: int, rng: np.random.Generator, device: torch.device, task_reward: bool = False
     ) -> Batch:
         """A uniform minibatch of stored transitions; `task_reward` puts the true reward in `ext_reward`."""
-        idx = rng.integers(0, self.size, size=batch_size)
+        return self.batch(rng.integers(0, self.size, size=batch_size), device, task_reward)
+
+    def batch(self, idx: np.ndarray, device: torch.device, task_reward: bool = False) -> Batch:
+        """The transitions in slots `idx` as a minibatch on `device`."""
 
         def t(a: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(a[idx]).to(device)
@@ -111,13 +121,27 @@ class ReplayBuffer:
             not_done=torch.from_numpy(1.0 - self.terminated[idx].astype(np.float32)).to(device),
         )
 
-    def relabel(self, fn: RewardFn, chunk: int = 65536) -> None:
-        """Recompute the extrinsic and intrinsic rewards of every filled slot with `fn`."""
+    def relabel(self, fn: RewardFn, version: int, chunk: int = 65536) -> None:
+        """Recompute the extrinsic and intrinsic rewards of every filled slot with `fn` (model `version`)."""
         for start in range(0, self.size, chunk):
-            stop = min(start + chunk, self.size)
-            ext, intr = fn(self.obs[start:stop], self.act[start:stop])
-            self.ext_reward[start:stop] = ext
-            self.int_reward[start:stop] = intr
+            self._label(np.arange(start, min(start + chunk, self.size)), fn, version)
+        self.labelled_until = self.total_added
+
+    def label_new(self, fn: RewardFn, version: int) -> int:
+        """Label the transitions added since the last `relabel` or `label_new`; return how many."""
+        n = min(self.total_added - self.labelled_until, self.size)
+        if n > 0:
+            self._label(self.newest_slots(n), fn, version)
+        self.labelled_until = self.total_added
+        return n
+
+    def newest_slots(self, n: int) -> np.ndarray:
+        """The slots of the `n` most recent transitions, oldest first, (n,) int64."""
+        return (self.cursor - n + np.arange(n)) % self.spec.capacity
+
+    def _label(self, slots: np.ndarray, fn: RewardFn, version: int) -> None:
+        ext, intr = fn(self.obs[slots], self.act[slots])
+        self.ext_reward[slots], self.int_reward[slots], self.reward_version[slots] = ext, intr, version
 
     def segment_starts(self, length: int, last_episodes: int) -> np.ndarray:
         """Slots that begin `length` consecutive steps of one episode among the most recent ones."""
@@ -152,22 +176,28 @@ class ReplayBuffer:
         tmp = path.with_name(path.name + ".tmp.npz")
         arrays = {name: getattr(self, name)[: self.size] for name in self.FIELDS}
         tasks = {f"task_{e}_{k}": v for e, ts in self.task_states.items() for k, v in ts.to_arrays().items()}
-        counters = np.array([self.cursor, self.size, self.total_added, self.spec.capacity])
+        counters = np.array(
+            [self.cursor, self.size, self.total_added, self.spec.capacity, self.labelled_until]
+        )
         np.savez(tmp, counters=counters, **arrays, **tasks)  # type: ignore[arg-type]
         tmp.replace(path)
 
     def load(self, path: Path) -> None:
         """Read a buffer written by `save` into this one (same spec)."""
         with np.load(path) as data:
-            cursor, size, total, capacity = (int(x) for x in data["counters"])
+            counters = [int(x) for x in data["counters"]]
+            cursor, size, total, capacity = counters[:4]
             if capacity != self.spec.capacity:
                 raise ValueError(f"buffer file holds capacity {capacity}, expected {self.spec.capacity}")
             for name in self.FIELDS:
-                getattr(self, name)[:size] = data[name]
+                if name in data:  # files written before `reward_version` existed lack it
+                    getattr(self, name)[:size] = data[name]
+            # Older files did not record what was labelled: take everything stored as labelled.
+            labelled_until = counters[4] if len(counters) > 4 else total
             grouped: dict[int, dict[str, np.ndarray]] = {}
             for key in data.files:
                 if key.startswith("task_"):
                     _, episode, field = key.split("_", 2)
                     grouped.setdefault(int(episode), {})[field] = data[key]
         self.task_states = {e: TaskState.from_arrays(a) for e, a in grouped.items()}
-        self.cursor, self.size, self.total_added = cursor, size, total
+        self.cursor, self.size, self.total_added, self.labelled_until = cursor, size, total, labelled_until

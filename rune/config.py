@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
+from rune.envs import Goals
 from rune.ppo import PPOConfig
 from rune.sac import SACConfig
 
@@ -24,6 +25,10 @@ class TrainConfig:
 
     task: str = "door-close-v3"
     """MetaWorld v3 task name."""
+    goals: Goals = "paper"
+    """Environment protocol: `paper` (B-Pref's and the RUNE paper's: a fresh goal placement every
+    reset, goal hidden from the observation) or `mt1` (one of MT1's 50 fixed variations, goal
+    observable)."""
     method: Method = "rune"
     """Exploration bonus added to the learned reward (or `task-reward`: no learned reward at all)."""
     algo: Literal["sac", "ppo"] = "sac"
@@ -64,11 +69,16 @@ class TrainConfig:
     ensemble_size: int = 3
     """Members of the reward-model ensemble."""
     selector: str = "disagreement"
-    """Query selection: uniform, disagreement or entropy (the first session is always uniform)."""
+    """Query selection: uniform, disagreement, entropy (B-Pref's: the members' mean entropy) or
+    entropy-of-mean (the entropy of the ensemble's mean preference); the first session is always
+    uniform."""
     candidate_factor: int = 10
     """Candidate pairs scored per query asked."""
     candidate_episodes: int = 100
     """Candidates come from this many most recent episodes."""
+    reset_updates: int = 100
+    """SAC gradient steps on the learned reward right after PEBBLE's critic reset, before the next
+    environment step (B-Pref's `reset_update`)."""
     reward_epochs: int = 10
     """Most epochs of reward-model training per session."""
     reward_accuracy_stop: float = 0.97
@@ -125,8 +135,13 @@ def validate(config: TrainConfig) -> None:
     for name, value in positive.items():
         if value <= 0:
             raise ConfigError(f"--{name} must be positive, got {value}")
-    if config.feedback < 0 or config.seed_steps < 0 or config.unsup_steps < 0 or config.eval_episodes < 0:
-        raise ConfigError("--feedback, --seed-steps, --unsup-steps and --eval-episodes must not be negative")
+    counts = {
+        "feedback": config.feedback, "seed-steps": config.seed_steps, "unsup-steps": config.unsup_steps,
+        "eval-episodes": config.eval_episodes, "reset-updates": config.reset_updates,
+    }  # fmt: skip
+    for name, value in counts.items():
+        if value < 0:
+            raise ConfigError(f"--{name} must not be negative, got {value}")
     if config.algo == "sac" and config.seed_steps < config.sac.batch_size:
         raise ConfigError(f"--seed-steps must be at least the SAC batch size ({config.sac.batch_size})")
     if config.algo == "ppo":

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import os
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -56,22 +56,48 @@ class Step:
     """True when the episode hit its time limit."""
 
 
-class MetaWorldEnv:
-    """One MetaWorld v3 task, a new goal variation drawn per episode from a seeded generator.
+Goals = Literal["paper", "mt1"]
+"""How each episode's goal and object placement are drawn, and whether the policy sees the goal.
 
-    Uses MetaWorld's public task API (`MT1`, `set_task`) rather than gymnasium's wrapper stack, so
+- `paper`: as B-Pref and the RUNE paper run MetaWorld (the task class built directly with
+  `_freeze_rand_vec = False`, goal hidden): a fresh placement drawn uniformly from the task's
+  random-reset space at every reset, and the observation's last three entries (the goal) zero.
+- `mt1`: MetaWorld's MT1 benchmark: one of its 50 fixed variations per episode, goal observable.
+"""
+
+GOALS: tuple[Goals, ...] = ("paper", "mt1")
+"""Every environment protocol, the default first."""
+
+
+class MetaWorldEnv:
+    """One MetaWorld v3 task, each episode's goal placement drawn by `goals` from a seeded generator.
+
+    Uses MetaWorld's environment classes directly rather than gymnasium's wrapper stack, so
     episodes end only at the time limit (no auto-termination on success) and resets are seeded by
-    the generator this object owns.
+    the generator this object owns: under either protocol the placement is drawn here and handed to
+    MetaWorld (its `_last_rand_vec`, frozen), never from numpy's global generator as B-Pref's is.
     """
 
-    def __init__(self, task: str, seed: int, max_episode_steps: int | None = None) -> None:
+    def __init__(
+        self, task: str, seed: int, max_episode_steps: int | None = None, goals: Goals = "paper"
+    ) -> None:
         import metaworld
         import mujoco
 
         self.task = check_task(task)
-        benchmark = metaworld.MT1(self.task, seed=seed)
-        self._tasks = benchmark.train_tasks
-        self._env = benchmark.train_classes[self.task]()
+        if goals not in GOALS:
+            raise ValueError(f"unknown goals protocol {goals!r}: choose one of {', '.join(GOALS)}")
+        self.goals: Goals = goals
+        if goals == "mt1":
+            benchmark = metaworld.MT1(self.task, seed=seed)
+            self._tasks = benchmark.train_tasks
+            self._env = benchmark.train_classes[self.task]()
+        else:
+            from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_HIDDEN
+
+            self._tasks = []
+            # The goal-hidden classes take a seed, which their base class's signature does not show.
+            self._env = ALL_V3_ENVIRONMENTS_GOAL_HIDDEN[f"{self.task}-goal-hidden"](seed=seed)  # type: ignore[call-arg]
         self._rng = np.random.default_rng(seed)
         self._mujoco = mujoco
         self._state_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -95,9 +121,18 @@ class MetaWorldEnv:
         return self._env.data
 
     def reset(self) -> np.ndarray:
-        """Start an episode on a freshly drawn goal variation; return the first observation."""
-        index = int(self._rng.integers(len(self._tasks)))
-        self._env.set_task(self._tasks[index])
+        """Start an episode on a freshly drawn goal placement; return the first observation."""
+        if self.goals == "mt1":
+            index = int(self._rng.integers(len(self._tasks)))
+            self._env.set_task(self._tasks[index])
+        else:
+            index = -1
+            space = self._env._random_reset_space
+            assert space is not None, f"{self.task} has no random reset space"
+            # MetaWorld reads a frozen placement from `_last_rand_vec`; drawing it here keeps resets
+            # seeded by this object's generator.
+            self._env._last_rand_vec = self._rng.uniform(space.low, space.high).astype(np.float64)
+            self._env._freeze_rand_vec = True
         obs, _ = self._env.reset()
         model = self._env.model
         self.task_state = TaskState(
@@ -160,7 +195,8 @@ class MetaWorldEnv:
             self.restore(task_state, physics)
         else:
             previous = current
-        return np.hstack((current, previous, task_state.target_pos)).astype(np.float32)
+        goal = np.zeros(3) if self.goals == "paper" else task_state.target_pos
+        return np.hstack((current, previous, goal)).astype(np.float32)
 
     def rewards_of_actions(self, actions: np.ndarray) -> np.ndarray:
         """MetaWorld's reward for taking each of `actions` (n, act_dim) from the current state, (n,).

@@ -104,9 +104,13 @@ class FeedbackLoop:
             data, c.reward_epochs, c.reward_batch_size, c.reward_accuracy_stop, rng=self.rng
         )
 
-    def relabel(self, buffer: ReplayBuffer) -> None:
+    def relabel(self, buffer: ReplayBuffer, version: int) -> None:
         """Every stored transition gets r_ext = ensemble mean and r_int = ensemble std."""
-        buffer.relabel(self.ensemble.predict)
+        buffer.relabel(self.ensemble.predict, version)
+
+    def label_new(self, buffer: ReplayBuffer, version: int) -> int:
+        """The transitions stored since the last (re)labelling get the ensemble's mean and std."""
+        return buffer.label_new(self.ensemble.predict, version)
 
 
 def reward_metrics(stats: RewardTrainStats) -> dict[str, float]:

@@ -4,7 +4,7 @@ Every bonus is one small class behind `IntrinsicReward`, built by name through `
 
 - `rune`: the reward ensemble's std, written into the buffer's `int_reward` at relabel time.
 - `none`: PEBBLE without a bonus.
-- `statent`: k-NN state entropy over the SAC minibatch (RE3 as the RUNE paper runs it).
+- `statent`: k-NN state entropy against a random sample of the buffer (as the RUNE paper runs it).
 - `disagreement`: variance of an ensemble of forward dynamics models (Pathak et al. 2019).
 - `icm`: prediction error of one forward dynamics model (the paper's "ICM").
 
@@ -220,15 +220,16 @@ class StateEntropyReward:
         self.stats.load_state_dict(state)
 
 
-class StateEntropyBonus(_Stateless):
-    """`statent`: distance to the k-th nearest neighbour within the minibatch (RE3 style).
+class StateEntropyBonus:
+    """`statent`: k-NN state entropy against a random sample of the buffer, over its running std.
 
-    The RUNE paper computes the k-NN against a random minibatch of 512 from the buffer rather than
-    the whole buffer; SAC's own minibatch is such a sample. Distances are in the raw state space.
+    As the RUNE paper's appendix runs the baseline: r_int(s) = ||s - s_kNN|| in the raw state
+    space, the neighbour searched among a random minibatch of 512 states drawn afresh from the
+    replay buffer for every SAC batch (the whole buffer grows too large), and the distance divided
+    by the running std of all distances so far, as PEBBLE's pre-training reward is.
 
-    By default the bonus of (s, a, s') is the novelty of s' among the minibatch's next states: it
-    credits the action with the state it reaches, whereas a bonus on s is the same for every action
-    at s and reaches the policy only through bootstrapping. `state="obs"` scores s instead.
+    `state="next_obs"` scores the state each transition reaches instead of the one it starts from:
+    that credits the action with its own novelty rather than only through bootstrapping.
     """
 
     def __init__(
@@ -238,24 +239,40 @@ class StateEntropyBonus(_Stateless):
         device: torch.device,
         generator: torch.Generator,
         *,
+        reference: Callable[[], torch.Tensor],
         k: int = 5,
-        state: Literal["next_obs", "obs"] = "next_obs",
+        state: Literal["obs", "next_obs"] = "obs",
     ) -> None:
         """
         Args:
+            reference: Draws the states the neighbours are searched among, (M, obs_dim) on
+                `device` (the trainer's: 512 uniform states of the replay buffer).
             k: Which neighbour (the paper tries 5 and 10).
-            state: Which state of each transition is scored, against the same field of the others.
+            state: Which state of each transition is scored.
         """
-        del obs_dim, act_dim, device, generator
+        del obs_dim, act_dim, generator
         if state not in ("next_obs", "obs"):
             raise ValueError(f"state must be 'next_obs' or 'obs', got {state!r}")
-        self.k = k
+        self.reference = reference
         self.state = state
+        self.entropy = StateEntropyReward(k=k, exclude_self=False, device=device)
 
     def bonus(self, batch: Batch) -> torch.Tensor:
-        """k-th nearest neighbour distance of each transition's state within the batch, (B,)."""
+        """Normalised k-th nearest neighbour distance of each transition's state, (B,)."""
         states = batch.next_obs if self.state == "next_obs" else batch.obs
-        return knn_distance(states, states, self.k, exclude_self=True)
+        return self.entropy(states, self.reference())
+
+    def observe(self, batch: Batch) -> dict[str, float]:
+        """Nothing to learn: the running std moves in `bonus`."""
+        return {}
+
+    def state_dict(self) -> dict[str, Any]:
+        """The running statistics of the distances."""
+        return self.entropy.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Inverse of `state_dict`."""
+        self.entropy.load_state_dict(state)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -4,9 +4,21 @@ from __future__ import annotations
 
 import itertools
 import math
+from typing import Literal
 
 import torch
 from torch import nn
+
+Init = Literal["linear", "orthogonal"]
+"""How weights start: `linear` is `nn.Linear`'s default (uniform in +-1/sqrt(fan_in), biases too);
+`orthogonal` is pytorch_sac's `weight_init` (orthogonal weights of gain 1, zero biases)."""
+
+INITS: tuple[Init, ...] = ("linear", "orthogonal")
+
+
+def _orthogonal(rows: int, cols: int, generator: torch.Generator) -> torch.Tensor:
+    """A (rows, cols) matrix with orthonormal rows or columns, as `nn.init.orthogonal_` draws it."""
+    return nn.init.orthogonal_(torch.empty(rows, cols), generator=generator)
 
 
 class StackedMLP(nn.Module):
@@ -26,17 +38,24 @@ class StackedMLP(nn.Module):
         n_hidden_layers: int,
         generator: torch.Generator,
         activation: str = "relu",
+        init: Init = "linear",
     ) -> None:
         super().__init__()
+        if init not in INITS:
+            raise ValueError(f"unknown init {init!r}: choose one of {', '.join(INITS)}")
         dims = [in_dim] + [hidden] * n_hidden_layers + [out_dim]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for fan_in, fan_out in itertools.pairwise(dims):
-            # nn.Linear's default init (kaiming-uniform with a=sqrt(5)), drawn from our generator.
-            bound = 1.0 / math.sqrt(fan_in)
-            weight = (torch.rand(n, fan_in, fan_out, generator=generator) * 2 - 1) * bound
-            bias = (torch.rand(n, 1, fan_out, generator=generator) * 2 - 1) * bound
-            self.weights.append(nn.Parameter(weight))
+            if init == "orthogonal":
+                weight = torch.stack([_orthogonal(fan_out, fan_in, generator).T for _ in range(n)])
+                bias = torch.zeros(n, 1, fan_out)
+            else:
+                # nn.Linear's default init (kaiming-uniform with a=sqrt(5)), drawn from our generator.
+                bound = 1.0 / math.sqrt(fan_in)
+                weight = (torch.rand(n, fan_in, fan_out, generator=generator) * 2 - 1) * bound
+                bias = (torch.rand(n, 1, fan_out, generator=generator) * 2 - 1) * bound
+            self.weights.append(nn.Parameter(weight.contiguous()))
             self.biases.append(nn.Parameter(bias))
         self.n = n
         self.activation = activation

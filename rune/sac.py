@@ -1,5 +1,8 @@
 """Soft actor-critic with twin critics evaluated as one stacked network.
 
+Actor and critics start as pytorch_sac's (the SAC of B-Pref and the RUNE paper): orthogonal
+weights of gain 1, zero biases.
+
 The maths is split the way the update is: `update_critic` and `update_actor_and_alpha` each take a
 batch and return a small stats record. The critic's target reward is `r_ext + beta * r_int`, so an
 intrinsic bonus (RUNE's ensemble std, or a baseline's) needs no change here.
@@ -99,7 +102,9 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig, generator: torch.Generator) -> None:
         super().__init__()
-        self.net = StackedMLP(1, obs_dim, config.hidden, 2 * act_dim, config.n_hidden_layers, generator)
+        self.net = StackedMLP(
+            1, obs_dim, config.hidden, 2 * act_dim, config.n_hidden_layers, generator, init="orthogonal"
+        )
         self.log_std_min = config.log_std_min
         self.log_std_max = config.log_std_max
 
@@ -158,7 +163,9 @@ class SAC:
 
     def _new_critic(self, generator: torch.Generator) -> StackedMLP:
         c = self.config
-        net = StackedMLP(2, self.obs_dim + self.act_dim, c.hidden, 1, c.n_hidden_layers, generator)
+        net = StackedMLP(
+            2, self.obs_dim + self.act_dim, c.hidden, 1, c.n_hidden_layers, generator, init="orthogonal"
+        )
         return net.to(self.device)
 
     def _adam(self, params: object, lr: float) -> torch.optim.Adam:

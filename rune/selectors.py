@@ -156,7 +156,20 @@ def binary_entropy(p: np.ndarray) -> np.ndarray:
 
 
 def entropy_score(probs: np.ndarray) -> np.ndarray:
-    """Binary entropy of the ensemble mean of P[segment 1 preferred]: (members, n) -> (n,)."""
+    """Mean over members of each member's binary entropy of P[segment 1 preferred]: (members, n) -> (n,).
+
+    B-Pref's `entropy` (`get_entropy`): each member's uncertainty, averaged, so pairs the members
+    are each unsure about rank first, not pairs on which confident members disagree.
+    """
+    return binary_entropy(probs).mean(axis=0)
+
+
+def entropy_of_mean_score(probs: np.ndarray) -> np.ndarray:
+    """Binary entropy of the ensemble mean of P[segment 1 preferred]: (members, n) -> (n,).
+
+    The ensemble's total predictive uncertainty: high where members are unsure and also where
+    they confidently disagree (it is the mean member entropy plus their mutual information).
+    """
     return binary_entropy(probs.mean(axis=0))
 
 
@@ -217,6 +230,7 @@ SELECTORS: dict[str, QuerySelector] = {
     "uniform": UniformSelector(),
     "disagreement": TopScoreSelector(disagreement_score),
     "entropy": TopScoreSelector(entropy_score),
+    "entropy-of-mean": TopScoreSelector(entropy_of_mean_score),
 }
 """Query selectors by name; adding one is one scoring function and one line here."""
 

@@ -130,8 +130,8 @@ class RunLoop(Generic[AgentT]):
         self.device = torch.device(config.device)
         self.rng = np.random.default_rng(config.seed)
         limit = config.max_episode_steps
-        self.env = MetaWorldEnv(config.task, seed=config.seed, max_episode_steps=limit)
-        self.eval_env = MetaWorldEnv(config.task, seed=config.seed + 10_000, max_episode_steps=limit)
+        self.env = MetaWorldEnv(config.task, config.seed, limit, config.goals)
+        self.eval_env = MetaWorldEnv(config.task, config.seed + 10_000, limit, config.goals)
 
     def set_phase(self, phase: Phase) -> None:
         """Record a phase change (the app shows it)."""
@@ -199,9 +199,9 @@ class RunLoop(Generic[AgentT]):
         self.progress.awaiting = None
         if stats is None:  # every answer was a skip: nothing to learn from yet
             return
+        self.progress.sessions_trained += 1  # the reward model's version from here on
         self.learned_from_session(first)
         self.metrics.log(self.progress.env_step, reward_metrics(stats))
-        self.progress.sessions_trained += 1
         self.save_checkpoint()
 
     def learned_from_session(self, first: bool) -> None:
@@ -250,7 +250,7 @@ class Trainer(RunLoop[SAC]):
             obs_dim, act_dim, n_members=config.ensemble_size, device=self.device,
             generator=torch.Generator().manual_seed(config.seed + 2),
         )  # fmt: skip
-        self.intrinsic = _intrinsic_for(config, obs_dim, act_dim, self.device)
+        self.intrinsic = _intrinsic_for(config, obs_dim, act_dim, self.device, self.reference_states)
         self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
         self.beta = ExponentialDecay(config.beta0, config.rho)
         self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
@@ -265,6 +265,11 @@ class Trainer(RunLoop[SAC]):
         self.phase: Phase | None = None
         self.collector: Collector | None = None
         self.asks_labels = config.method != "task-reward"
+
+    def reference_states(self) -> torch.Tensor:
+        """A uniform sample of the buffer's states, (STATENT_REFERENCE, obs_dim), for `statent`."""
+        slots = self.rng.integers(0, self.buffer.size, size=STATENT_REFERENCE)
+        return torch.from_numpy(self.buffer.obs[slots]).to(self.device)
 
     def checkpoint_extras(self) -> dict[str, object]:
         """The intrinsic reward's own state (a dynamics model, for the baselines)."""
@@ -340,7 +345,13 @@ class Trainer(RunLoop[SAC]):
         self.agent.update(dataclasses.replace(batch, ext_reward=reward, int_reward=torch.zeros_like(reward)))
 
     def policy_step(self) -> None:
-        """SAC on the learned reward plus the method's intrinsic bonus."""
+        """SAC on the learned reward plus the method's intrinsic bonus.
+
+        The transitions collected since the last labelling get the current ensemble's mean and std
+        first (as the reference's `r_hat_std` at every step does), so no sampled transition holds a
+        reward nobody computed.
+        """
+        self.feedback.label_new(self.buffer, version=self.progress.sessions_trained)
         batch = self.buffer.sample(self.config.sac.batch_size, self.rng, self.device)
         self.intrinsic.observe(batch)
         batch = dataclasses.replace(batch, int_reward=self.intrinsic.bonus(batch))
@@ -354,9 +365,12 @@ class Trainer(RunLoop[SAC]):
     def learned_from_session(self, first: bool) -> None:
         """Relabel the whole buffer with the new ensemble; after pre-training, fresh critics."""
         self.set_phase("relabelling")
-        self.feedback.relabel(self.buffer)
+        self.feedback.relabel(self.buffer, version=self.progress.sessions_trained)
         if first:
             self.agent.reset_critic()  # PEBBLE: the pre-trained critic valued the entropy reward
+            self.set_phase("learning")
+            for _ in range(self.config.reset_updates):
+                self.policy_step()
 
     def wait_while_paused(self) -> None:
         """Check for a pause now and then, not every step."""
@@ -388,10 +402,21 @@ TRAINERS: dict[str, TrainerFactory] = {"sac": Trainer, "ppo": _ppo_trainer}
 """The trainer of each `--algo`: PEBBLE's SAC loop, or PrefPPO's rollouts."""
 
 
-def _intrinsic_for(config: TrainConfig, obs_dim: int, act_dim: int, device: torch.device) -> IntrinsicReward:
-    """The method's exploration bonus (`pebble` has none)."""
+STATENT_REFERENCE = 512
+"""States of the buffer the `statent` baseline searches for neighbours, drawn afresh per batch (the
+RUNE paper's appendix, after RE3)."""
+
+
+def _intrinsic_for(
+    config: TrainConfig,
+    obs_dim: int,
+    act_dim: int,
+    device: torch.device,
+    reference: Callable[[], torch.Tensor],
+) -> IntrinsicReward:
+    """The method's exploration bonus (`pebble` has none); `reference` draws states of the buffer."""
     name = {"pebble": "none", "task-reward": "none"}.get(config.method, config.method)
-    options = {"k": config.knn_k} if name == "statent" else {}
+    options: dict[str, object] = {"k": config.knn_k, "reference": reference} if name == "statent" else {}
     generator = torch.Generator().manual_seed(config.seed + 3)
     return make_intrinsic(name, obs_dim, act_dim, device, generator, **options)
 

@@ -117,7 +117,8 @@ class PPOTrainer(RunLoop[PPO]):
                 labels=f"{self.feedback.labels_used()}/{c.feedback}", refresh=False,
             )  # fmt: skip
         bar.close()
-        self.evaluate()
+        if p.next_eval_step != p.env_step + c.eval_every:  # not just evaluated: one evaluation per step
+            self.evaluate()
         self.save_checkpoint()
         self.set_phase("done")
 
@@ -165,8 +166,13 @@ class PPOTrainer(RunLoop[PPO]):
         return self.state_entropy(states, reference).cpu().numpy()
 
     def learned_reward(self, rollout: Rollout) -> np.ndarray:
-        """Ensemble mean plus beta_t times ensemble std, on the actions as executed."""
-        mean, std = self.ensemble.predict(self.buffer.obs[rollout.slots], self.buffer.act[rollout.slots])
+        """Ensemble mean plus beta_t times ensemble std, on the actions as executed.
+
+        The rollout's transitions are labelled in the buffer by the current ensemble first, so each
+        slot records which reward model rewarded it, as in `Trainer`.
+        """
+        self.feedback.label_new(self.buffer, version=self.progress.sessions_trained)
+        mean, std = self.buffer.ext_reward[rollout.slots], self.buffer.int_reward[rollout.slots]
         beta = np.array([self.beta(int(t)) for t in rollout.steps], np.float32)
         return mean + beta * std
 

@@ -32,7 +32,8 @@ class TaskState:
     task: str
     """MetaWorld task name, for example `door-close-v3`."""
     task_index: int
-    """Index of the goal variation among the task's MetaWorld training tasks."""
+    """Index of the goal variation among the task's MT1 training tasks; -1 where the placement was
+    drawn fresh (the `paper` protocol) or is unknown."""
     body_pos: np.ndarray
     """`model.body_pos` after reset, (nbody, 3) float64: objects placed per episode."""
     body_quat: np.ndarray

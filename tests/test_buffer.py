@@ -29,10 +29,32 @@ def _reward_fn(obs: np.ndarray, act: np.ndarray) -> tuple[np.ndarray, np.ndarray
 def test_relabel_matches_a_naive_loop_after_the_ring_wraps() -> None:
     buffer = _filled(capacity=50, n=137)
     assert buffer.size == 50 and buffer.cursor == 137 % 50
-    buffer.relabel(_reward_fn, chunk=8)
+    buffer.relabel(_reward_fn, version=1, chunk=8)
     for i in range(buffer.size):
         ext, intr = _reward_fn(buffer.obs[i : i + 1], buffer.act[i : i + 1])
         assert np.isclose(buffer.ext_reward[i], ext[0]) and np.isclose(buffer.int_reward[i], intr[0])
+
+
+def test_label_new_labels_exactly_the_transitions_added_since_across_the_wrap() -> None:
+    buffer = _filled(capacity=50, n=40)
+    assert (buffer.reward_version[: buffer.size] == ReplayBuffer.UNLABELLED).all()
+    buffer.relabel(_reward_fn, version=1)
+    assert (buffer.reward_version[: buffer.size] == 1).all()
+    rng = np.random.default_rng(1)
+    for t in range(23):  # wraps the ring: slots 40..49 then 0..12
+        obs = rng.normal(size=3)
+        buffer.add(obs, rng.normal(size=2), obs, 0.0, False, False, np.zeros(4), 99, t)
+    new = buffer.newest_slots(23)
+    np.testing.assert_array_equal(new, (40 + np.arange(23)) % 50)
+    assert (buffer.reward_version[new] == ReplayBuffer.UNLABELLED).all()
+    assert buffer.label_new(_reward_fn, version=2) == 23
+    ext, intr = _reward_fn(buffer.obs[new], buffer.act[new])
+    np.testing.assert_allclose(buffer.ext_reward[new], ext)
+    np.testing.assert_allclose(buffer.int_reward[new], intr)
+    assert (buffer.reward_version[new] == 2).all()
+    old = np.setdiff1d(np.arange(50), new)
+    assert (buffer.reward_version[old] == 1).all()
+    assert buffer.label_new(_reward_fn, version=3) == 0
 
 
 def test_segment_starts_stay_within_one_episode_across_the_wrap() -> None:
@@ -64,7 +86,7 @@ def test_sample_returns_tensors_of_the_batch_size() -> None:
 
 def test_sample_can_carry_the_task_reward_instead_of_the_learned_one() -> None:
     buffer = _filled(capacity=50, n=30)  # slot t holds true reward t
-    buffer.relabel(_reward_fn)
+    buffer.relabel(_reward_fn, version=1)
     batch = buffer.sample(16, np.random.default_rng(0), torch.device("cpu"), task_reward=True)
     slots = batch.ext_reward.numpy().astype(int)
     np.testing.assert_array_equal(batch.obs.numpy(), buffer.obs[slots])

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from rune.envs import MetaWorldEnv, UnknownTaskError, check_task
+from rune.envs import GOALS, Goals, MetaWorldEnv, UnknownTaskError, check_task
 
 
 @pytest.mark.parametrize("task", ["door-close-v3", "window-close-v3", "reach-v3", "drawer-open-v3"])
@@ -20,9 +20,10 @@ def test_unknown_task_names_the_closest_valid_ones() -> None:
         check_task("door-clsoe-v3")
 
 
-def test_same_seed_same_episodes() -> None:
+@pytest.mark.parametrize("goals", GOALS)
+def test_same_seed_same_episodes(goals: Goals) -> None:
     def rollout(seed: int) -> np.ndarray:
-        with MetaWorldEnv("door-close-v3", seed=seed) as env:
+        with MetaWorldEnv("door-close-v3", seed=seed, goals=goals) as env:
             rng = np.random.default_rng(0)
             obs = [env.reset()]
             obs += [env.step(rng.uniform(-1, 1, 4)).obs for _ in range(20)]
@@ -39,9 +40,10 @@ def test_episode_truncates_at_the_time_limit() -> None:
         assert flags == [False] * 29 + [True]
 
 
-def test_stored_steps_restore_in_a_fresh_env_with_identical_observation() -> None:
+@pytest.mark.parametrize("goals", GOALS)
+def test_stored_steps_restore_in_a_fresh_env_with_identical_observation(goals: Goals) -> None:
     rng = np.random.default_rng(1)
-    with MetaWorldEnv("door-close-v3", seed=0) as env:
+    with MetaWorldEnv("door-close-v3", seed=0, goals=goals) as env:
         env.reset()
         obs = env.reset()  # a second episode: the task state must carry its new goal variation
         observations, states = [], []
@@ -51,9 +53,34 @@ def test_stored_steps_restore_in_a_fresh_env_with_identical_observation() -> Non
             observations.append(obs)
             obs = env.step(rng.uniform(-1, 1, 4)).obs
     assert task_state is not None
-    with MetaWorldEnv("door-close-v3", seed=123) as fresh:
+    with MetaWorldEnv("door-close-v3", seed=123, goals=goals) as fresh:
         fresh.reset()
         for t in (0, 1, 30, 59):
             previous = states[t - 1] if t else None
             restored = fresh.observation_at(task_state, states[t], previous)
             np.testing.assert_array_equal(restored, observations[t])
+
+
+def test_paper_goals_hide_the_goal_and_draw_a_fresh_placement_every_reset() -> None:
+    with MetaWorldEnv("door-close-v3", seed=0, goals="paper") as env:
+        targets = []
+        for _ in range(5):
+            obs = env.reset()
+            np.testing.assert_array_equal(obs[-3:], 0.0)
+            assert env.task_state is not None and env.task_state.task_index == -1
+            targets.append(env.task_state.target_pos)
+            np.testing.assert_array_equal(env.step(np.zeros(4)).obs[-3:], 0.0)
+    assert len({tuple(t) for t in targets}) == 5
+
+
+def test_mt1_goals_show_the_goal_and_draw_among_fifty_variations() -> None:
+    with MetaWorldEnv("door-close-v3", seed=0, goals="mt1") as env:
+        obs = env.reset()
+        assert env.task_state is not None and 0 <= env.task_state.task_index < 50
+        np.testing.assert_allclose(obs[-3:], env.task_state.target_pos, rtol=1e-6)
+        assert np.abs(obs[-3:]).sum() > 0
+
+
+def test_unknown_goals_protocol_is_refused() -> None:
+    with pytest.raises(ValueError, match="paper"):
+        MetaWorldEnv("door-close-v3", seed=0, goals="random")  # type: ignore[arg-type]

@@ -42,6 +42,8 @@ def _batch(seed: int, size: int = 64) -> Batch:
 
 
 def _make(name: str, seed: int = 0, **options: object) -> IntrinsicReward:
+    if name == "statent":
+        options.setdefault("reference", lambda: _batch(99, size=512).obs)
     return make_intrinsic(name, OBS_DIM, ACT_DIM, CPU, torch.Generator().manual_seed(seed), **options)
 
 
@@ -102,12 +104,33 @@ def test_knn_distance_needs_enough_neighbours() -> None:
         knn_distance(torch.zeros(5, 2), torch.zeros(5, 2), k=5, exclude_self=True)
 
 
-@pytest.mark.parametrize(("k", "state"), [(5, "next_obs"), (10, "obs")])
-def test_statent_is_the_knn_distance_within_the_minibatch(k: int, state: str) -> None:
-    batch = _batch(1, size=32)
-    states = getattr(batch, state).numpy()
-    bonus = _make("statent", k=k, state=state).bonus(batch)
-    np.testing.assert_allclose(bonus.numpy(), _naive_knn(states, states, k, True), rtol=1e-5)
+@pytest.mark.parametrize(("k", "state"), [(5, "obs"), (10, "next_obs")])
+def test_statent_is_the_knn_distance_to_a_fresh_buffer_sample_over_its_running_std(
+    k: int, state: str
+) -> None:
+    draws = iter(range(100, 103))
+    samples: list[torch.Tensor] = []
+
+    def reference() -> torch.Tensor:  # a new random sample of "the buffer" at every call
+        samples.append(_batch(next(draws), size=512).obs)
+        return samples[-1]
+
+    statent = _make("statent", k=k, state=state, reference=reference)
+    seen: list[np.ndarray] = []
+    for seed in (1, 2):
+        batch = _batch(seed, size=32)
+        states = getattr(batch, state).numpy()
+        bonus = statent.bonus(batch).numpy()
+        distance = _naive_knn(states, samples[-1].numpy(), k, exclude_self=False)
+        seen.append(distance)
+        np.testing.assert_allclose(bonus, distance / np.concatenate(seen).std(), rtol=1e-4)
+    assert len(samples) == 2  # one reference sample per minibatch
+    fixed = _batch(7, size=512).obs
+    restored = _make("statent", k=k, state=state, reference=lambda: fixed)
+    restored.load_state_dict(statent.state_dict())
+    statent.reference = lambda: fixed  # type: ignore[attr-defined]
+    batch = _batch(3, size=32)
+    torch.testing.assert_close(restored.bonus(batch), statent.bonus(batch))
 
 
 def test_running_mean_std_matches_numpy_over_concatenated_batches() -> None:

@@ -102,3 +102,16 @@ def test_reset_critic_keeps_the_actor() -> None:
     agent.reset_critic()
     assert all(torch.equal(p, q) for p, q in zip(agent.actor.parameters(), actor, strict=True))
     assert not all(torch.equal(p, q) for p, q in zip(agent.critic.parameters(), critic, strict=True))
+
+
+def test_actor_and_critics_start_as_pytorch_sac_does_orthogonal_with_zero_biases() -> None:
+    agent = SAC(11, 3, SACConfig(hidden=32, n_hidden_layers=2), torch.device("cpu"), seed=0)
+    for net in (agent.actor.net, agent.critic, agent.critic_target):
+        for weight, bias in zip(net.weights, net.biases, strict=True):
+            for member in weight.detach():  # (in, out): nn.Linear's (out, in) weight, transposed
+                small = min(member.shape)
+                gram = member.T @ member if member.shape[0] >= member.shape[1] else member @ member.T
+                torch.testing.assert_close(gram, torch.eye(small), atol=1e-5, rtol=0)
+            assert torch.count_nonzero(bias) == 0
+    agent.reset_critic()
+    torch.testing.assert_close(agent.critic.biases[0].detach(), torch.zeros_like(agent.critic.biases[0]))

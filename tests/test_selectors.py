@@ -49,14 +49,20 @@ def naive_top_k(scores: list[float], k: int) -> list[int]:
     return sorted(range(len(scores)), key=lambda i: -scores[i])[:k]
 
 
-@pytest.mark.parametrize("name", ["disagreement", "entropy"])
+def _entropy(p: float) -> float:
+    return -(p * math.log(p) + (1 - p) * math.log(1 - p))
+
+
+@pytest.mark.parametrize("name", ["disagreement", "entropy", "entropy-of-mean"])
 def test_uncertainty_selectors_pick_the_naive_top_k(name: str) -> None:
     rng = np.random.default_rng(1)
     probs = rng.uniform(size=(3, 200))
     if name == "disagreement":
         scores = [float(np.std(probs[:, i])) for i in range(200)]
+    elif name == "entropy":  # B-Pref's: each member's entropy, then the mean over members
+        scores = [sum(_entropy(p) for p in probs[:, i].tolist()) / 3 for i in range(200)]
     else:
-        scores = [-(p * math.log(p) + (1 - p) * math.log(1 - p)) for p in probs.mean(0).tolist()]
+        scores = [_entropy(p) for p in probs.mean(0).tolist()]
     chosen = make_selector(name).select(candidates(200), 20, TablePreferences(probs), rng)
     assert chosen.indices.tolist() == naive_top_k(scores, 20)
     np.testing.assert_allclose(chosen.scores, [scores[i] for i in chosen.indices], rtol=1e-5)
