@@ -346,9 +346,16 @@ def prepare(config: ServeConfig) -> ServeConfig:
         raise FormError(f"--port must lie in 0..65535, got {config.port}")
     train = config.train
     run_dir = train.resolved_run_dir()
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FormError(
+            f"--run-dir {run_dir} is a file: pass a directory (the app keeps the run's store,"
+            " checkpoints and clips in it)"
+        )
     stored = None
     if store_path(run_dir).exists():
-        with Store.open(run_dir, create=False) as store:
+        # Only a resumed run is written to (and so upgraded, if its store is older); otherwise
+        # this only looks, and leaves the directory as it found it.
+        with Store.open(run_dir, create=train.resume) as store:
             stored = store.get_run(run_dir.name)
     if train.resume:
         if stored is None:

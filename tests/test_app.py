@@ -23,7 +23,7 @@ from app.config import ServeConfig
 from app.labelling import after_choice_text
 from app.panels import summary_text
 from app.runs import FormError, fresh_run_dir, instruction, new_run_config
-from app.server import App, prepare
+from app.server import App, prepare, serve_main
 from app.stats import (
     Agreement,
     Schedule,
@@ -35,7 +35,7 @@ from app.stats import (
 from app.trainer_process import SpawnedTrainer, config_from_stored, describe_exit
 from rune.config import TrainConfig
 from rune.envs import MetaWorldEnv
-from rune.store import LabelledQuery, Metric, NewQuery, Store
+from rune.store import LabelledQuery, Metric, NewQuery, Store, StoreError
 from rune.types import Label, Query, Segment
 
 TASK = "door-close-v3"
@@ -282,6 +282,22 @@ def test_serve_options_are_checked_before_anything_starts(tmp_path: Path, segmen
     (run_dir / "checkpoint.pt").touch()
     resumed = prepare(ServeConfig(train=TrainConfig(task="door-open-v3", run_dir=run_dir, resume=True))).train
     assert (resumed.task, resumed.feedback, resumed.resume, resumed.run_dir) == (TASK, 77, True, run_dir)
+
+
+def test_serve_refuses_a_file_as_its_run_directory_and_leaves_it_alone(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    empty = tmp_path / "empty"
+    empty.touch()
+    with pytest.raises(FormError, match="is a file: pass a directory"):
+        prepare(ServeConfig(train=TrainConfig(run_dir=empty)))
+    assert serve_main(ServeConfig(train=TrainConfig(run_dir=empty))) == 2
+    assert "is a file" in capsys.readouterr().err and empty.stat().st_size == 0
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "store.sqlite").touch()
+    with pytest.raises(StoreError, match="is empty"):
+        prepare(ServeConfig(train=TrainConfig(run_dir=tmp_path / "run")))
+    assert (tmp_path / "run" / "store.sqlite").stat().st_size == 0
 
 
 def test_a_stored_config_rebuilds_the_same_train_config(tmp_path: Path) -> None:

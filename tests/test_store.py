@@ -370,3 +370,84 @@ def test_every_acknowledged_label_survives_sigkill(tmp_path: Path, rng: np.rando
         answered = {lq.query.id for lq in store.labelled_queries(RUN)}
         assert set(acknowledged) <= answered
         assert store._one("SELECT count(*) FROM labels WHERE undone_at IS NULL")[0] == len(answered)
+
+
+# Faults: every SQLite error is a StoreError, and read-only callers change nothing.
+
+
+def test_a_full_disk_while_claiming_is_a_store_error_that_says_what_to_do(
+    store: Store, rng: np.random.Generator
+) -> None:
+    seed_queries(store, RUN, 300, rng)
+    pages = store._one("PRAGMA page_count")[0]
+    store._one(f"PRAGMA max_page_count = {pages}")  # the file may not grow: as on a full disk
+    with pytest.raises(StoreError, match="disk is full: free some space") as caught:
+        for i in range(300):  # each lease fills its pages a little more
+            store.claim_next(RUN, f"tab-{i}")
+    assert "\n" not in str(caught.value)
+    assert store.count_labels(RUN) == 0  # the failed claim was rolled back; reads go on
+    store.close()
+    with pytest.raises(StoreError, match="closed"):
+        store.get_run(RUN)
+
+
+def test_a_database_locked_by_another_process_is_a_store_error(
+    tmp_path: Path, rng: np.random.Generator
+) -> None:
+    with Store.open(tmp_path) as store, Store.open(tmp_path, busy_timeout=0.05) as other:
+        store.create_run(RUN, {})
+        seed_queries(store, RUN, 2, rng)
+        with store.transaction():
+            with pytest.raises(StoreError, match="locked by another process"):
+                other.claim_next(RUN, "tab")
+            with pytest.raises(StoreError, match="locked by another process"):
+                other.add_metrics(RUN, 1, {"x": 1.0})
+
+
+def _version_1_store(directory: Path) -> Path:
+    """A store as rune wrote it before labels could be undone (schema version 1), with a run."""
+    file = directory / "store.sqlite"
+    directory.mkdir()
+    db = sqlite_utils.Database(file)
+    migrations.apply(db, stop_before="m002_label_undo")
+    db.table("runs").insert({"id": RUN, "config": "{}", "status": "running", "created_at": "2026-01-01"})
+    db.close()
+    return file
+
+
+def _run_cli(argv: list[str]) -> int:
+    from rune.cli import main
+
+    with pytest.raises(SystemExit) as exit:
+        main(argv)
+    return int(exit.value.code or 0)
+
+
+def test_export_and_render_never_turn_an_empty_file_into_a_store(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    empty = tmp_path / "empty"
+    empty.touch()
+    assert _run_cli(["export", str(empty), "--out", str(tmp_path / "out.jsonl")]) == 1
+    assert "is empty" in capsys.readouterr().err and empty.stat().st_size == 0
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "store.sqlite").touch()
+    assert _run_cli(["render", str(run_dir), "--query", "1", "--out", str(tmp_path / "clip.mp4")]) == 1
+    assert "is empty" in capsys.readouterr().err and (run_dir / "store.sqlite").stat().st_size == 0
+    assert not (tmp_path / "out.jsonl").exists() and not (tmp_path / "clip.mp4").exists()
+
+
+def test_export_and_render_refuse_an_old_store_instead_of_upgrading_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    file = _version_1_store(tmp_path / "old")
+    assert _run_cli(["export", str(file.parent), "--out", str(tmp_path / "out.npz")]) == 1
+    assert "older than this rune's" in capsys.readouterr().err
+    assert _run_cli(["render", str(file.parent), "--query", "1", "--out", str(tmp_path / "c.mp4")]) == 1
+    assert "older than this rune's" in capsys.readouterr().err
+    assert schema_version(sqlite_utils.Database(file)) == 1
+    with Store.open(tmp_path / "new") as store:
+        store.create_run(RUN, {})
+    with Store.open(tmp_path / "new", create=False) as store, pytest.raises(StoreError, match="read-only"):
+        store.set_run_status(RUN, "paused")

@@ -164,16 +164,9 @@ def upgrade(db: Database, where: str) -> None:
     Raises:
         StoreError: The store is newer than this code, or a SQLite file of something else.
     """
-    version = schema_version(db)
-    if version > SCHEMA_VERSION:
-        raise StoreError(
-            f"{where} has store schema version {version}, newer than this rune's {SCHEMA_VERSION}: "
-            "upgrade rune-hitl to open it"
-        )
+    version = _known_version(db, where)
     if version == SCHEMA_VERSION:
         return
-    if version == 0 and db.table_names():
-        raise StoreError(f"{where} is a SQLite database but not a rune store: point at a run directory")
     # IMMEDIATE takes the write lock first, so two processes opening a fresh run directory at once
     # queue up here and the second finds nothing pending instead of creating tables twice.
     db.conn.execute("BEGIN IMMEDIATE")
@@ -183,3 +176,38 @@ def upgrade(db: Database, where: str) -> None:
         db.conn.rollback()
         raise
     db.conn.commit()
+
+
+def check_current(db: Database, where: str) -> None:
+    """Refuse, without writing anything, a `db` that is not a store of exactly `SCHEMA_VERSION`.
+
+    Read-only callers (export, render) use this instead of `upgrade`: they must not change a
+    file, and this code cannot read an older schema.
+
+    Raises:
+        StoreError: The file is empty, not a rune store, or an older or newer store.
+    """
+    version = _known_version(db, where)
+    if version == 0:
+        raise StoreError(
+            f"{where} is empty: it holds no rune store; point at a run directory that rune has written to"
+        )
+    if version < SCHEMA_VERSION:
+        raise StoreError(
+            f"{where} has store schema version {version}, older than this rune's {SCHEMA_VERSION}: open"
+            " it once with a command that writes it (rune serve --resume or rune train --resume) to"
+            " upgrade it; export and render never change a store"
+        )
+
+
+def _known_version(db: Database, where: str) -> int:
+    """`db`'s schema version, refusing a newer store and a SQLite file of something else."""
+    version = schema_version(db)
+    if version > SCHEMA_VERSION:
+        raise StoreError(
+            f"{where} has store schema version {version}, newer than this rune's {SCHEMA_VERSION}: "
+            "upgrade rune-hitl to open it"
+        )
+    if version == 0 and db.table_names():
+        raise StoreError(f"{where} is a SQLite database but not a rune store: point at a run directory")
+    return version

@@ -8,6 +8,11 @@ own calls with a re-entrant lock, so one `Store` can serve all of a web server's
 process (trainer, app, scripted labeller) opens its own. Every method commits before it returns,
 except inside `with store.transaction():`, which commits the whole block at its end.
 
+Faults. Whatever SQLite raises (a full disk, a database locked too long, a damaged file) leaves a
+`Store` method as a `StoreError` with a one-line message that says what to do, and the
+transaction it interrupted is rolled back. `Store.open(path, create=False)` opens read-only, for
+callers that only look (export, render): it never creates, upgrades or writes a store.
+
 Schema and hot path. sqlite-utils owns the schema (`rune.store.schema`, ordered migrations); the
 statements a claim or a label runs are plain parametrised SQL, so a reader sees each one.
 """
@@ -70,18 +75,39 @@ def _iso(unix_seconds: float) -> str:
     return datetime.datetime.fromtimestamp(unix_seconds, datetime.UTC).isoformat(timespec="milliseconds")
 
 
+_ERROR_ADVICE = {
+    "SQLITE_NOTADB": "{file} is not a SQLite database: point at a run directory or its " + STORE_FILENAME,
+    "SQLITE_CANTOPEN": "cannot open {file}: check that its directory exists and is writable",
+    "SQLITE_BUSY": "{file} stayed locked by another process: try again when it is less busy",
+    "SQLITE_LOCKED": "{file} stayed locked by another process: try again when it is less busy",
+    "SQLITE_FULL": "cannot write {file}, the disk is full: free some space on it and try again",
+    "SQLITE_READONLY": "cannot write {file}, it is open read-only or not writable: check its permissions",
+    "SQLITE_PERM": "cannot write {file}: check its permissions and those of its directory",
+    "SQLITE_IOERR": "cannot read or write {file} (disk I/O error): check the disk and that the file is there",
+    "SQLITE_CORRUPT": "{file} is damaged: restore it from a copy, or start the run in a new directory",
+}
+"""What to do about each SQLite primary result code (extended codes such as SQLITE_IOERR_WRITE
+share their primary code's advice)."""
+
+
 def _store_error(file: Path, error: sqlite3.Error) -> StoreError:
     """SQLite's complaint about `file` as one line saying what to do."""
-    name = getattr(error, "sqlite_errorname", "")
-    if name == "SQLITE_NOTADB":
-        return StoreError(
-            f"{file} is not a SQLite database: point at a run directory or its {STORE_FILENAME}"
-        )
-    if name == "SQLITE_CANTOPEN":
-        return StoreError(f"cannot open {file}: check that its directory exists and is writable")
-    if name in ("SQLITE_BUSY", "SQLITE_LOCKED"):
-        return StoreError(f"{file} stayed locked by another process: try again when it is less busy")
-    return StoreError(f"cannot use {file}: {error}")
+    name = getattr(error, "sqlite_errorname", None) or ""
+    for code, advice in _ERROR_ADVICE.items():
+        if name == code or name.startswith(code + "_"):
+            return StoreError(advice.format(file=file))
+    if isinstance(error, sqlite3.ProgrammingError) and "closed" in str(error):
+        return StoreError(f"the store {file} was closed: open it again with Store.open")
+    return StoreError(f"cannot use {file}: {' '.join(str(error).split())}")
+
+
+@contextlib.contextmanager
+def _as_store_errors(file: Path) -> Iterator[None]:
+    """Turn whatever SQLite raises inside the block into a StoreError about `file`."""
+    try:
+        yield
+    except sqlite3.Error as error:
+        raise _store_error(file, error) from None
 
 
 def _connect(file: Path, busy_timeout: float) -> sqlite3.Connection:
@@ -96,6 +122,24 @@ def _connect(file: Path, busy_timeout: float) -> sqlite3.Connection:
         # In WAL mode NORMAL loses no committed transaction when a process dies (the WAL is in
         # the OS cache); only a power cut may lose the last few. FULL would fsync every commit.
         conn.execute("PRAGMA synchronous=NORMAL")
+    except sqlite3.Error as error:
+        conn.close()
+        raise _store_error(file, error) from None
+    except BaseException:
+        conn.close()
+        raise
+    conn.row_factory = sqlite3.Row
+    return conn
+
+
+def _connect_readonly(file: Path, busy_timeout: float) -> sqlite3.Connection:
+    """A read-only connection to the current-version store `file`, which is left exactly as it is."""
+    # mode=ro: SQLite itself refuses every write, so nothing here can create, upgrade or change it.
+    uri = f"{file.resolve().as_uri()}?mode=ro"
+    with _as_store_errors(file):
+        conn = sqlite3.connect(uri, uri=True, timeout=busy_timeout, check_same_thread=False)
+    try:
+        schema.check_current(Database(conn, execute_plugins=False), str(file))
     except sqlite3.Error as error:
         conn.close()
         raise _store_error(file, error) from None
@@ -158,18 +202,21 @@ class Store:
 
         Args:
             path: A run directory (its `store.sqlite` is used) or a `.sqlite` file.
-            create: Create the directory and an empty store if missing; if False a missing store
-                is an error, so read-only callers such as export change nothing.
+            create: Create the directory and an empty store if missing, and upgrade an older
+                store. If False the store is opened read-only, for callers that only look (export,
+                render): a missing, empty or older store is an error and nothing is ever written.
             busy_timeout: Seconds a write waits for another process's transaction.
 
         Raises:
-            StoreError: The path is missing (with `create=False`), not a SQLite file, not a rune
-                store, or written by a newer rune.
+            StoreError: The path is missing or empty or the store older (with `create=False`), not a
+                SQLite file, not a rune store, or written by a newer rune.
         """
         file = store_path(path)
-        if not file.exists():
-            if not create:
+        if not create:
+            if not file.is_file():
                 raise StoreError(f"no store at {file}: pass a run directory that rune has written to")
+            return cls(_connect_readonly(file, busy_timeout), file)
+        if not file.exists():
             try:
                 file.parent.mkdir(parents=True, exist_ok=True)
             except OSError as error:
@@ -178,7 +225,7 @@ class Store:
 
     def close(self) -> None:
         """Close the connection; the store is unusable afterwards."""
-        with self._lock:
+        with self._lock, _as_store_errors(self.path):
             self._conn.close()
 
     def __enter__(self) -> Store:
@@ -195,21 +242,24 @@ class Store:
     @contextlib.contextmanager
     def transaction(self) -> Iterator[None]:
         """Group several calls into one transaction: all of them are committed at the end, or none."""
-        with self._lock:
+        with self._lock, _as_store_errors(self.path):
             if self._conn.in_transaction:
                 with self._savepoint():
                     yield
                 return
-            try:
-                self._conn.execute("BEGIN IMMEDIATE")
-            except sqlite3.OperationalError as error:
-                raise _store_error(self.path, error) from None
+            self._conn.execute("BEGIN IMMEDIATE")
             try:
                 yield
                 self._conn.commit()
             except BaseException:
-                self._conn.rollback()
+                self._rollback()
                 raise
+
+    def _rollback(self) -> None:
+        # A failed rollback (the disk went away) must not hide the error that caused it; SQLite
+        # rolls back a transaction that was never committed when the connection closes.
+        with contextlib.suppress(sqlite3.Error):
+            self._conn.rollback()
 
     @contextlib.contextmanager
     def _savepoint(self) -> Iterator[None]:
@@ -224,15 +274,15 @@ class Store:
         self._conn.execute("RELEASE nested")
 
     def _all(self, sql: str, params: Iterable[Any] = ()) -> list[sqlite3.Row]:
-        with self._lock:
+        with self._lock, _as_store_errors(self.path):
             return self._conn.execute(sql, tuple(params)).fetchall()
 
     def _one(self, sql: str, params: Iterable[Any] = ()) -> sqlite3.Row | None:
-        with self._lock:
+        with self._lock, _as_store_errors(self.path):
             return self._conn.execute(sql, tuple(params)).fetchone()
 
     def _write(self, sql: str, params: Iterable[Any] = ()) -> sqlite3.Cursor:
-        """Run one statement; the caller holds a transaction."""
+        """Run one statement; the caller holds a transaction, which turns SQLite's errors into ours."""
         return self._conn.execute(sql, tuple(params))
 
     def _require_run(self, run_id: str) -> None:
