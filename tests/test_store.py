@@ -18,6 +18,7 @@ from store_writer import claim_all, label_until_empty, make_segment, seed_querie
 
 from rune.store import SCHEMA_VERSION, Store, StoreError
 from rune.store.schema import migrations, schema_version
+from rune.types import Label
 
 RUN = "run-0"
 WRITER = Path(__file__).with_name("store_writer.py")
@@ -451,3 +452,20 @@ def test_export_and_render_refuse_an_old_store_instead_of_upgrading_it(
         store.create_run(RUN, {})
     with Store.open(tmp_path / "new", create=False) as store, pytest.raises(StoreError, match="read-only"):
         store.set_run_status(RUN, "paused")
+
+
+def test_annotator_names_are_kept_as_plain_short_text(store: Store, rng: np.random.Generator) -> None:
+    seed_queries(store, RUN, 4, rng)
+    typed = {"\u202eevil\u202c  name\n\x00\u200b": "evil name", "x" * 100_000: "x" * 100}
+    for name, kept in typed.items():
+        query = store.claim_next(RUN, "tab")
+        assert store.submit_label(query.id, "tab", "left", name, "human").annotator == kept
+    query = store.claim_next(RUN, "tab")
+    with pytest.raises(StoreError, match="visible character"):
+        store.submit_label(query.id, "tab", "left", "\u200d\t\x07", "human")
+    store.record_label(
+        Label(query.id, "skip", "\u2066ada\u2069", "human", "2026-01-01T00:00:00", 1.0), "import"
+    )
+    stored = [lq.label.annotator for lq in store.labelled_queries(RUN)]
+    assert stored == [*typed.values(), "ada"]
+    assert {row["name"] for row in store._all("SELECT name FROM annotators")} == set(stored)

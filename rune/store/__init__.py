@@ -6,6 +6,7 @@ with Store.open(run_dir) as store:
 """
 
 from rune.store.records import (
+    MAX_ANNOTATOR_LENGTH,
     RUN_STATUSES,
     AnsweredPair,
     Event,
@@ -15,6 +16,7 @@ from rune.store.records import (
     Run,
     RunStatus,
     StoreError,
+    clean_annotator,
 )
 from rune.store.schema import SCHEMA_VERSION
 from rune.store.store import DEFAULT_BUSY_TIMEOUT, DEFAULT_LEASE_SECONDS, STORE_FILENAME, Store, store_path
@@ -22,6 +24,7 @@ from rune.store.store import DEFAULT_BUSY_TIMEOUT, DEFAULT_LEASE_SECONDS, STORE_
 __all__ = [
     "DEFAULT_BUSY_TIMEOUT",
     "DEFAULT_LEASE_SECONDS",
+    "MAX_ANNOTATOR_LENGTH",
     "RUN_STATUSES",
     "SCHEMA_VERSION",
     "STORE_FILENAME",
@@ -34,5 +37,6 @@ __all__ = [
     "RunStatus",
     "Store",
     "StoreError",
+    "clean_annotator",
     "store_path",
 ]

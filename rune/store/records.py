@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import unicodedata
 from collections.abc import Mapping
 from typing import Any, Literal, NamedTuple, get_args
 
@@ -16,6 +17,23 @@ RUN_STATUSES: tuple[RunStatus, ...] = get_args(RunStatus)
 
 class StoreError(Exception):
     """A store operation refused; the message is one line naming the problem and the fix."""
+
+
+MAX_ANNOTATOR_LENGTH = 100
+"""Characters of an annotator's name the store keeps; the rest is cut off."""
+
+
+def clean_annotator(name: str) -> str:
+    """An annotator's name as the store keeps it: plain text of at most `MAX_ANNOTATOR_LENGTH`.
+
+    Names come from people (a browser's text box) and from scripts and are shown back to
+    everyone, so control characters (Unicode category Cc) and format characters (Cf: bidi
+    overrides that reverse the text around them, zero-width characters) are dropped, every run of
+    whitespace becomes one space, and the name is cut at `MAX_ANNOTATOR_LENGTH` characters. The
+    result may be empty.
+    """
+    visible = "".join(c for c in " ".join(name.split()) if unicodedata.category(c) not in ("Cc", "Cf"))
+    return " ".join(visible.split())[:MAX_ANNOTATOR_LENGTH].rstrip()
 
 
 @dataclasses.dataclass(frozen=True)

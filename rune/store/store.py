@@ -45,6 +45,7 @@ from rune.store.records import (
     Run,
     RunStatus,
     StoreError,
+    clean_annotator,
 )
 from rune.types import Choice, Label, Query, Segment, Source
 
@@ -148,6 +149,14 @@ def _connect_readonly(file: Path, busy_timeout: float) -> sqlite3.Connection:
         raise
     conn.row_factory = sqlite3.Row
     return conn
+
+
+def _annotator(name: str) -> str:
+    """The name a label is stored under; every label-writing method passes its name through here."""
+    clean = clean_annotator(name)
+    if not clean:
+        raise StoreError("the annotator's name has no visible character: give a name")
+    return clean
 
 
 def _real(value: float | None) -> float:
@@ -519,21 +528,22 @@ class Store:
             query_id: The query answered.
             holder: Who holds the lease (a browser tab, a teacher process).
             choice: `left`, `right`, `equal` or `skip`.
-            annotator: The person's or teacher's name.
+            annotator: The person's or teacher's name, kept as `clean_annotator` makes it.
             source: `human` or `scripted`.
             seconds: Time taken to answer; None measures it from when the query was leased.
 
         Raises:
             StoreError: The query is not leased to `holder` (never claimed, expired, someone
-                else's, or already answered).
+                else's, or already answered), or the name has no visible character.
         """
         now = time.time()
+        name = _annotator(annotator)
         with self.transaction():
             leased_at = self._own_lease(query_id, holder, now)
             label = Label(
                 query_id=query_id,
                 choice=choice,
-                annotator=annotator,
+                annotator=name,
                 source=source,
                 created_at=_iso(now),
                 seconds=now - leased_at if seconds is None else float(seconds),
@@ -584,7 +594,9 @@ class Store:
         self._write("UPDATE queries SET status = 'answered' WHERE id = ?", [label.query_id])
 
     def record_label(self, label: Label, holder: str) -> None:
-        """Store a label given elsewhere (an imported dataset) as is: no lease, its own timestamps."""
+        """Store a label given elsewhere (an imported dataset): no lease, its own timestamps, and
+        its annotator's name as `clean_annotator` makes it."""
+        label = dataclasses.replace(label, annotator=_annotator(label.annotator))
         with self.transaction():
             if self.get_query(label.query_id).status == "answered":
                 raise StoreError(f"query {label.query_id} is already answered")
