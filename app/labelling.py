@@ -15,9 +15,10 @@ from typing import TYPE_CHECKING, Any, Literal
 import viser
 
 from app.clips import SPEEDS, clip_html, notice_html
+from app.messages import plain
 from app.runs import ActiveRun, instruction
 from app.stats import RunSnapshot
-from rune.store import StoreError
+from rune.store import StoreError, clean_annotator
 from rune.types import Choice, Query
 
 if TYPE_CHECKING:
@@ -80,7 +81,7 @@ class LabellingView:
     # Widgets.
 
     def _build(self, gui: viser.GuiApi) -> None:
-        self._title = gui.add_markdown(f"#### {instruction(self.run.config.task)}")
+        self._title = gui.add_markdown(f"#### {plain(instruction(self.run.config.task))}")
         self._status = gui.add_markdown("")
         self._clip = gui.add_html(notice_html("Type your name below and press Start labelling."))
         self._name = gui.add_text("Your name", "", hint="Recorded with every label you give")
@@ -130,7 +131,7 @@ class LabellingView:
     # Callbacks.
 
     def _on_start(self) -> None:
-        name = " ".join(self._name.value.split())
+        name = clean_annotator(self._name.value)
         if not name:
             self._note.content = "**Type your name first:** it is recorded with every label."
             return
@@ -140,7 +141,7 @@ class LabellingView:
             self.annotator = name
             self._show_labelling_widgets()
             self._note.content = (
-                f"Labelling as **{name}**. Hotkeys: 1 left, 2 right, 3 equal, 4 can't tell, U undo"
+                f"Labelling as **{plain(name)}**. Hotkeys: 1 left, 2 right, 3 equal, 4 can't tell, U undo"
             )
             self._advance()
         self.client.local_storage.set_item(NAME_KEY, name)
@@ -156,7 +157,7 @@ class LabellingView:
             try:
                 self.run.store.submit_label(query.id, self.holder, choice, self.annotator, "human", seconds)
             except StoreError as error:
-                self._note.content = f"**That answer was not saved:** {error}."
+                self._note.content = f"**That answer was not saved:** {plain(error)}"
             else:
                 self.labelled += 1
                 self._note.content = after_choice_text(choice, query)
@@ -169,7 +170,7 @@ class LabellingView:
             try:
                 query = self.run.store.undo_last(self.holder, self.app.config.lease_seconds)
             except StoreError as error:
-                self._note.content = f"**Cannot undo:** {error}."
+                self._note.content = f"**Cannot undo:** {plain(error)}"
                 return
             if query is None:
                 self._note.content = "Nothing to undo: this tab has given no label in this session."
@@ -225,7 +226,7 @@ class LabellingView:
         """A new run started from some tab: drop this tab's lease in the old one, start over."""
         self.run.store.release(self.holder)
         self.run, self.current, self.shown_at, self.labelled = run, None, None, 0
-        self._title.content = f"#### {instruction(run.config.task)}"
+        self._title.content = f"#### {plain(instruction(run.config.task))}"
         if not run.human:
             self._show_scripted()
         elif self.annotator is not None:
@@ -239,7 +240,7 @@ class LabellingView:
                 self.run.run_id, self.holder, self.app.config.lease_seconds
             )
         except StoreError as error:
-            self._note.content = f"**Cannot fetch a pair:** {error}."
+            self._note.content = f"**Cannot fetch a pair:** {plain(error)}"
         self.leased_at = time.monotonic()
         if self.current is not None:
             self.app.clips.wake()
@@ -296,7 +297,7 @@ class LabellingView:
         if same_run and snapshot.session is not None and snapshot.session_waiting:
             parts.append(f"{snapshot.session_waiting} unanswered in feedback session {snapshot.session}")
         if self.annotator is not None:
-            parts.append(f"{self.annotator}: {self.labelled} labels")
+            parts.append(f"{plain(self.annotator)}: {self.labelled} labels")
         if same_run:
             parts.append(f"run: {snapshot.labels_used} of {snapshot.budget} labels")
         return " · ".join(parts)

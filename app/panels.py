@@ -9,6 +9,7 @@ import numpy as np
 import viser
 import viser.uplot
 
+from app.messages import plain
 from app.runs import METHODS, FormError, new_run_config
 from app.stats import Curve, RunSnapshot, percent
 from rune.store import StoreError
@@ -38,7 +39,7 @@ def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) ->
     if not snapshot.exists:
         return "**Trainer:** starting the run…"
     lines = [
-        f"**Trainer:** {snapshot.phase or 'starting'} ({snapshot.status})",
+        f"**Trainer:** {plain(snapshot.phase or 'starting')} ({plain(snapshot.status)})",
         f"**Environment steps:** {snapshot.env_step:,} / {snapshot.total_steps:,}",
         f"**Labels:** {snapshot.labels_used} / {snapshot.budget} in the run",
     ]
@@ -48,7 +49,7 @@ def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) ->
             f"{snapshot.session_waiting} waiting"
         )
     if annotator is not None:
-        you = f"**{annotator}:** {labelled} labels in this tab"
+        you = f"**{plain(annotator)}:** {labelled} labels in this tab"
         agreement = snapshot.agreement.get(annotator)
         if labelled and agreement is not None and agreement.rate is not None:
             rate, decided = percent(agreement.rate), agreement.decided
@@ -126,7 +127,7 @@ class ControlsView:
         try:
             self.app.set_paused(paused)
         except StoreError as error:
-            self._message.content = f"**Cannot {'pause' if paused else 'continue'}:** {error}"
+            self._message.content = f"**Cannot {'pause' if paused else 'continue'}:** {plain(error)}"
             return
         self._pause.visible, self._continue.visible = not paused, paused
         self._message.content = "Paused: the trainer holds at its next check." if paused else ""
@@ -135,7 +136,7 @@ class ControlsView:
         try:
             self.app.resume_training()
         except FormError as error:
-            self._message.content = f"**Cannot resume:** {error}"
+            self._message.content = f"**Cannot resume:** {plain(error)}"
             return
         self._resume.visible = False
         self._message.content = "Resuming from the last checkpoint…"
@@ -157,16 +158,16 @@ class ControlsView:
                 self._beta0.value, self._rho.value,
             )  # fmt: skip
         except FormError as error:
-            self._form_message.content = f"**Not started:** {error}"
+            self._form_message.content = f"**Not started:** {plain(error)}"
             return
         self.app.start_new_run(config)
-        self._form_message.content = f"Starting **{config.resolved_run_dir().name}**…"
+        self._form_message.content = f"Starting **{plain(config.resolved_run_dir().name)}**…"
 
     # The monitor's tick.
 
     def render(self, snapshot: RunSnapshot, trainer: TrainerStatus) -> None:
         """Show the trainer's state and offer what fits it (viser sends only what changed)."""
-        self._trainer.content = f"**Run:** `{snapshot.run_id}`  \n{trainer.text}"
+        self._trainer.content = f"**Run:** {plain(snapshot.run_id)}  \n{trainer.text}"
         self._resume.visible = trainer.can_resume
         paused = snapshot.status == "paused"
         running = snapshot.exists and snapshot.status in ("created", "running", "paused") and trainer.alive

@@ -28,6 +28,7 @@ import viser
 from app.clips import ClipWorker
 from app.config import ServeConfig
 from app.labelling import LabellingView
+from app.messages import plain
 from app.panels import ControlsView, ProgressView
 from app.runs import ActiveRun, FormError, check_config
 from app.stats import RunSnapshot, SnapshotReader
@@ -60,7 +61,7 @@ class TrainerStatus:
     """The trainer process as the Run panel shows it."""
 
     text: str
-    """One or two lines of markdown."""
+    """One or two lines of markdown (anything quoted in it passed through `plain`)."""
     alive: bool
     """True while a trainer may be running (also when this app does not manage one)."""
     can_resume: bool
@@ -189,7 +190,8 @@ class App:
         if code == 0:
             return TrainerStatus("**Trainer process:** finished.", alive=False, can_resume=False)
         error = self.snapshot.last_error or "no error was recorded"
-        text = f"**The trainer process stopped:** it {describe_exit(code)}.  \n`{error}`  \nNo label is lost."
+        stopped = f"**The trainer process stopped:** it {describe_exit(code)}."
+        text = f"{stopped}  \n{plain(error)}  \nNo label is lost."
         return TrainerStatus(text, alive=False, can_resume=True)
 
     def set_paused(self, paused: bool) -> None:
@@ -218,7 +220,7 @@ class App:
     def _switch_run(self, config: TrainConfig) -> None:
         name = config.resolved_run_dir().name
         with self._lock:
-            self._busy, old, trainer = f"Starting the run `{name}`…", self.active, self._trainer
+            self._busy, old, trainer = f"Starting the run {plain(name)}…", self.active, self._trainer
             self._exit_seen = True  # stopped on purpose: not a death to record
         try:
             if trainer is not None:
@@ -230,7 +232,7 @@ class App:
             self._start_trainer(config)
         except Exception as error:
             log.exception("cannot start the run %s", name)
-            self._problem = f"**Could not start `{name}`:** {error}"
+            self._problem = f"**Could not start {plain(name)}:** {plain(error)}"
         finally:
             with self._lock:
                 self._busy = None
@@ -250,10 +252,10 @@ class App:
             try:
                 count = export_dataset(run.run_dir, path, run.run_id)
             except (DatasetError, StoreError) as error:
-                report(f"**No download:** {error}")
+                report(f"**No download:** {plain(error)}")
                 return
             client.send_file_download(path.name, path.read_bytes(), save_immediately=True)
-        report(f"Downloaded `{path.name}`: {count} answered pairs.")
+        report(f"Downloaded {plain(path.name)}: {count} answered pairs.")
 
     # Tabs.
 

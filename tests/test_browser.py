@@ -69,9 +69,14 @@ def browser() -> Iterator[Any]:
         browser.close()
 
 
-def open_tab(browser: Any, app: App, name: str | None) -> Any:
-    """A new browser context on the app; with a name, labelling started and the first pair shown."""
+def open_tab(browser: Any, app: App, name: str | None, dialogs: list[str] | None = None) -> Any:
+    """A new browser context on the app; with a name, labelling started and the first pair shown.
+
+    Every alert, confirm or prompt the page opens is dismissed and its text added to `dialogs`.
+    """
     page = browser.new_context(viewport=VIEWPORT).new_page()
+    seen = [] if dialogs is None else dialogs
+    page.on("dialog", lambda dialog: (seen.append(dialog.message), dialog.dismiss()))
     page.goto(app.url)
     page.get_by_role("button", name="Start labelling", exact=True).wait_for(timeout=30_000)
     if name is not None:
@@ -214,6 +219,30 @@ def test_a_tab_closed_in_the_middle_of_a_label_leaves_the_store_sound(
     stored = labels(app)
     assert held not in stored or stored[held][1] == "dan"
     assert answer(ada, button="Left is better") in labels(app)  # the app carries on
+
+
+def test_a_name_is_shown_as_the_text_typed_never_as_html(
+    browser: Any, served: tuple[App, FakeLauncher]
+) -> None:
+    app, _ = served
+    name, dialogs = "<img src=x onerror=alert(1)>", []
+    page = open_tab(browser, app, name, dialogs)
+    query = answer(page, button="Left is better")
+    page.get_by_text(f"{name}: 1 labels").first.wait_for(timeout=10_000)  # status line, after the label
+    assert page.get_by_text(f"{name}: 1 labels in this tab").is_visible()  # the progress panel
+    assert page.evaluate("document.querySelectorAll('img[src=\"x\"]').length") == 0 and dialogs == []
+    assert labels(app)[query] == ("left", name, "human")
+    page.context.close()
+
+
+def test_a_very_long_name_is_cut_to_100_characters(browser: Any, served: tuple[App, FakeLauncher]) -> None:
+    app, _ = served
+    page = open_tab(browser, app, "y" * 100_000)
+    query = answer(page, key="2")
+    assert labels(app)[query] == ("right", "y" * 100, "human")
+    page.get_by_text(f"{'y' * 100}: 1 labels in this tab").wait_for(timeout=10_000)
+    assert not page.evaluate("document.body.innerText.includes('y'.repeat(101))")
+    page.context.close()
 
 
 def test_the_labels_download_as_jsonl(ada: Any, served: tuple[App, FakeLauncher]) -> None:
