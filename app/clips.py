@@ -16,6 +16,7 @@ import logging
 import threading
 from collections.abc import Callable
 
+from app.messages import ProblemLog
 from app.runs import ActiveRun
 from rune.render import MIME_TYPES, ClipCache, SegmentRenderer, clip_format, render_pair_clip
 from rune.store import Store, StoreError
@@ -117,8 +118,10 @@ class ClipWorker:
         on_ready: Callable[[int], None] = lambda query_id: None,
         fps: int = 20,
         threads: int = RENDER_THREADS,
+        problems: ProblemLog | None = None,
     ) -> None:
-        """Render `width` x `height` per segment, keeping `prerender` pending pairs ready."""
+        """Render `width` x `height` per segment, keeping `prerender` pending pairs ready; store
+        faults go to `problems` (printed once), as it meets them ten times a second."""
         self.width, self.height, self.prerender, self.fps, self.threads = (
             width,
             height,
@@ -127,6 +130,7 @@ class ClipWorker:
             threads,
         )
         self.on_ready = on_ready
+        self._problems = ProblemLog(log) if problems is None else problems
         self.broken: str | None = None
         """Why no clip can be rendered at all (no GL here), or None."""
         self._target: ClipTarget | None = None
@@ -206,7 +210,7 @@ class ClipWorker:
         try:
             open_queries = self._open_queries(target).refresh()
         except StoreError as error:
-            log.warning("clip worker cannot read the store: %s", error)
+            self._problems.report(f"the clip worker cannot read the store: {error}")
             return None
 
         def done(query_id: int) -> bool:

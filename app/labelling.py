@@ -157,8 +157,9 @@ class LabellingView:
             try:
                 self.run.store.submit_label(query.id, self.holder, choice, self.annotator, "human", seconds)
             except StoreError as error:
-                self._note.content = f"**That answer was not saved:** {plain(error)}"
+                self._trouble("That answer was not saved", error)
             else:
+                self.app.problems.clear()  # the store takes writes again
                 self.labelled += 1
                 self._note.content = after_choice_text(choice, query)
             self._advance()
@@ -170,7 +171,7 @@ class LabellingView:
             try:
                 query = self.run.store.undo_last(self.holder, self.app.config.lease_seconds)
             except StoreError as error:
-                self._note.content = f"**Cannot undo:** {plain(error)}"
+                self._trouble("Cannot undo", error)
                 return
             if query is None:
                 self._note.content = "Nothing to undo: this tab has given no label in this session."
@@ -218,13 +219,19 @@ class LabellingView:
         """The tab is gone: give its pair back to the queue; nothing it does afterwards counts."""
         with self._lock:
             self._closed = True
-            self.run.store.release(self.holder)
+            try:
+                self.run.store.release(self.holder)
+            except StoreError as error:  # its lease runs out on its own
+                self.app.problems.report(str(error))
 
     # Helpers; the lock is held.
 
     def _follow(self, run: ActiveRun) -> None:
         """A new run started from some tab: drop this tab's lease in the old one, start over."""
-        self.run.store.release(self.holder)
+        try:
+            self.run.store.release(self.holder)
+        except StoreError as error:  # its lease runs out on its own
+            self.app.problems.report(str(error))
         self.run, self.current, self.shown_at, self.labelled = run, None, None, 0
         self._title.content = f"#### {plain(instruction(run.config.task))}"
         if not run.human:
@@ -240,7 +247,7 @@ class LabellingView:
                 self.run.run_id, self.holder, self.app.config.lease_seconds
             )
         except StoreError as error:
-            self._note.content = f"**Cannot fetch a pair:** {plain(error)}"
+            self._trouble("Cannot fetch a pair", error)
         self.leased_at = time.monotonic()
         if self.current is not None:
             self.app.clips.wake()
@@ -253,6 +260,11 @@ class LabellingView:
             self.leased_at = time.monotonic()
         except StoreError:
             pass  # the pair stays on screen; its answer will say if the lease was lost
+
+    def _trouble(self, what: str, error: StoreError) -> None:
+        """Say in the tab what went wrong, and print it once in the terminal."""
+        self._note.content = f"**{what}:** {plain(error)}"
+        self.app.problems.report(str(error))
 
     def _show(self) -> None:
         query = self.current

@@ -34,13 +34,21 @@ class ProblemLog:
         self._seen: set[str] = set()
         self._lock = threading.Lock()
 
-    def report(self, message: str) -> None:
-        """Print `message` as a warning unless it was printed since the last `clear`."""
+    def report(self, message: str, bug: BaseException | None = None) -> None:
+        """Print `message` unless it was printed since the last `clear`.
+
+        Args:
+            message: One line; a store fault's message already says what to do.
+            bug: An exception nobody expected, printed once as an error with its traceback.
+        """
         with self._lock:
             if message in self._seen:
                 return
             self._seen.add(message)
-        self._logger.warning("%s", message)
+        if bug is None:
+            self._logger.warning("%s", message)
+        else:
+            self._logger.error("%s", message, exc_info=bug)
 
     def clear(self) -> None:
         """Things work again: print the next problem even if it was seen before."""

@@ -128,6 +128,7 @@ class ControlsView:
             self.app.set_paused(paused)
         except StoreError as error:
             self._message.content = f"**Cannot {'pause' if paused else 'continue'}:** {plain(error)}"
+            self.app.problems.report(str(error))
             return
         self._pause.visible, self._continue.visible = not paused, paused
         self._message.content = "Paused: the trainer holds at its next check." if paused else ""

@@ -28,7 +28,7 @@ import viser
 from app.clips import ClipWorker
 from app.config import ServeConfig
 from app.labelling import LabellingView
-from app.messages import plain
+from app.messages import ProblemLog, plain
 from app.panels import ControlsView, ProgressView
 from app.runs import ActiveRun, FormError, check_config
 from app.stats import RunSnapshot, SnapshotReader
@@ -95,7 +95,11 @@ class App:
         """Prepare the app for `config` (its `train.run_dir` set); `start` starts it."""
         self.config = config
         self._launcher = launcher
-        self.clips = ClipWorker(config.clip_width, config.clip_height, config.prerender, self._clip_ready)
+        self.problems = ProblemLog(log)
+        """Store faults and the like, printed once each however often the threads meet them."""
+        self.clips = ClipWorker(
+            config.clip_width, config.clip_height, config.prerender, self._clip_ready, problems=self.problems
+        )
         self.server: viser.ViserServer | None = None
         self.snapshot = RunSnapshot(config.train.resolved_run_dir().name, exists=False)
         """The run as the monitor last read it."""
@@ -298,8 +302,10 @@ class App:
         while not self._stopping.wait(TICK_SECONDS):
             try:
                 self.tick()
-            except Exception:  # the monitor must outlive any one bad read
-                log.exception("monitor tick failed")
+            except StoreError as error:
+                self.problems.report(str(error))
+            except Exception as error:  # the monitor must outlive any one bad read
+                self.problems.report(f"monitor tick failed: {error!r}", error)
 
     def tick(self) -> None:
         """Read the run, watch the trainer, refresh every tab."""
@@ -308,7 +314,7 @@ class App:
         try:
             self.snapshot = reader.read()
         except StoreError as error:
-            log.warning("cannot read the store: %s", error)
+            self.problems.report(str(error))
             return
         self._watch_trainer(run)
         trainer = self.trainer_status()
@@ -318,8 +324,10 @@ class App:
         for tab in tabs:
             try:
                 tab.refresh(self.snapshot, trainer)
-            except Exception:  # one tab's trouble must not stop the others' updates
-                log.exception("refresh of %s failed", tab.holder)
+            except StoreError as error:
+                self.problems.report(str(error))
+            except Exception as error:  # one tab's trouble must not stop the others' updates
+                self.problems.report(f"refresh of a tab failed: {error!r}", error)
 
     def _watch_trainer(self, run: ActiveRun) -> None:
         """Record the exit of a trainer that died without a word, so the store tells the truth."""

@@ -7,7 +7,9 @@ One app serves the whole module: a run whose store holds pairs of a real MetaWor
 from __future__ import annotations
 
 import json
+import logging
 import shutil
+import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -242,6 +244,44 @@ def test_a_very_long_name_is_cut_to_100_characters(browser: Any, served: tuple[A
     assert labels(app)[query] == ("right", "y" * 100, "human")
     page.get_by_text(f"{'y' * 100}: 1 labels in this tab").wait_for(timeout=10_000)
     assert not page.evaluate("document.body.innerText.includes('y'.repeat(101))")
+    page.context.close()
+
+
+class FullDisk:
+    """A store's connection on a full disk: reads work, and every write fails as SQLite's does."""
+
+    def __init__(self, conn: sqlite3.Connection) -> None:
+        self.conn = conn
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.conn, name)
+
+    def execute(self, sql: str, params: Any = ()) -> sqlite3.Cursor:
+        if sql.split()[0].upper() in ("INSERT", "UPDATE", "DELETE"):
+            error = sqlite3.OperationalError("database or disk is full")
+            error.sqlite_errorcode, error.sqlite_errorname = sqlite3.SQLITE_FULL, "SQLITE_FULL"  # type: ignore[attr-defined]
+            raise error
+        return self.conn.execute(sql, params)
+
+
+def test_a_full_disk_is_shown_in_the_tab_and_printed_once(
+    browser: Any, served: tuple[App, FakeLauncher], caplog: pytest.LogCaptureFixture
+) -> None:
+    app, _ = served
+    page = open_tab(browser, app, "eve")
+    store = app.active.store
+    store._conn = FullDisk(store._conn)  # type: ignore[assignment]
+    try:
+        page.wait_for_timeout(300)
+        page.keyboard.press("1")  # the answer, then every tick's claim, meet the full disk
+        page.get_by_text("the disk is full: free some space").wait_for(timeout=10_000)
+        page.wait_for_timeout(2000)  # four ticks
+    finally:
+        store._conn = store._conn.conn  # type: ignore[attr-defined]
+    full = [record for record in caplog.records if "disk is full" in record.getMessage()]
+    assert len(full) == 1 and full[0].levelno == logging.WARNING
+    assert not [record for record in caplog.records if record.exc_info]
+    shown_query(page)  # space again: the tab takes a pair on its own
     page.context.close()
 
 
