@@ -36,7 +36,7 @@ class ServeConfig:
     """The run the app trains (default: door-close-v3, RUNE, 500 labels over 30k steps, people as
     the teacher; `--steps 500000 --unsup-steps 9000 --session-interval 10000` is the paper's length)."""
     lease_seconds: float = 300.0
-    """A shown pair returns to the queue if not answered within this time."""
+    """A shown pair returns to the queue this long after the tab's last click or key press."""
     prerender: int = 3
     """Upcoming pairs kept rendered ahead of the labellers."""
     clip_width: int = 320

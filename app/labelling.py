@@ -1,8 +1,11 @@
 """One tab's labelling view: the name prompt, the pair on screen, the four choices, undo, playback.
 
 Each tab is its own lease holder: it claims one query at a time, so two tabs never see the same
-pair, and a closed tab's lease goes back to the queue. A callback reads the widgets, makes one
-store call and updates the widgets; rendering happens in the clip worker, never here.
+pair, and a closed tab's lease goes back to the queue. A lease ends `lease_seconds` after the
+person's last click or key press in the tab, however long the tab stays open: a forgotten tab
+gives its pair back, says so, and claims nothing until the person presses "Continue labelling".
+A callback reads the widgets, makes one store call and updates the widgets; rendering happens in
+the clip worker, never here.
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ REPEAT_GUARD_SECONDS = 0.25
 """A choice this soon after a pair appeared is ignored: a double click or a held key must not
 answer a pair nobody has looked at yet."""
 
+CONTINUE_LABEL = "Continue labelling"
+
 NAME_KEY = "rune-annotator"
 """localStorage key that remembers the name typed in this browser."""
 
@@ -55,6 +60,10 @@ def after_choice_text(choice: Choice, query: Query) -> str:
         f"Saved: *{CHOICE_WORDS[choice]}*. The reward models' disagreement on that pair was "
         f"{query.disagreement:.3f} (their mean P[right better] {query.mean_pref:.2f})."
     )
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds:.0f} seconds" if seconds < 90 else f"{seconds / 60:.0f} minutes"
 
 
 class LabellingView:
@@ -69,7 +78,10 @@ class LabellingView:
         """The pair this tab holds the lease of."""
         self.shown_at: float | None = None
         """When its clip appeared (None while it renders); a label's `seconds` count from here."""
-        self.leased_at = 0.0
+        self.active_at = time.monotonic()
+        """When the person last clicked or pressed a key here; every lease ends `lease_seconds` later."""
+        self.away = False
+        """True once the tab went that long without a click: it holds no pair until they continue."""
         self.labelled = 0
         """Labels given in this tab to the current run (undo takes one back)."""
         self.speed = 1.0
@@ -96,6 +108,8 @@ class LabellingView:
         self._playback.on_click(lambda event: self._on_playback(event.target.value))
         self._undo = gui.add_button(UNDO_LABEL, visible=False, hint="Hotkey U", color="gray")
         self._undo.on_click(lambda _: self._on_undo())
+        self._continue = gui.add_button(CONTINUE_LABEL, visible=False, color="green")
+        self._continue.on_click(lambda _: self._on_continue())
         self._note = gui.add_markdown("")
         if not self.run.human:
             self._show_scripted()
@@ -138,7 +152,7 @@ class LabellingView:
         with self._lock:
             if self.annotator is not None or not self.run.human:
                 return
-            self.annotator = name
+            self.annotator, self.active_at = name, time.monotonic()
             self._show_labelling_widgets()
             self._note.content = (
                 f"Labelling as **{plain(name)}**. Hotkeys: 1 left, 2 right, 3 equal, 4 can't tell, U undo"
@@ -151,7 +165,8 @@ class LabellingView:
             query, shown_at = self.current, self.shown_at
             if self.annotator is None or query is None or shown_at is None:
                 return
-            seconds = time.monotonic() - shown_at
+            self.active_at = time.monotonic()
+            seconds = self.active_at - shown_at
             if seconds < REPEAT_GUARD_SECONDS:
                 return
             try:
@@ -166,8 +181,9 @@ class LabellingView:
 
     def _on_undo(self) -> None:
         with self._lock:
-            if self.annotator is None:
+            if self.annotator is None or self.away:
                 return
+            self.active_at = time.monotonic()
             try:
                 query = self.run.store.undo_last(self.holder, self.app.config.lease_seconds)
             except StoreError as error:
@@ -177,7 +193,7 @@ class LabellingView:
                 self._note.content = "Nothing to undo: this tab has given no label in this session."
                 return
             self.labelled -= 1
-            self.current, self.shown_at, self.leased_at = query, None, time.monotonic()
+            self.current, self.shown_at = query, None
             self._note.content = "Label taken back: choose again."
             self._show()
 
@@ -185,30 +201,39 @@ class LabellingView:
         with self._lock:
             self.speed = SPEEDS.get(value, self.speed)
             if self.shown_at is not None:
+                self.active_at = time.monotonic()
                 self._show()
+
+    def _on_continue(self) -> None:
+        with self._lock:
+            if not self.away:
+                return
+            self.away, self.active_at, self._continue.visible = False, time.monotonic(), False
+            self._note.content = "Welcome back."
+            self._advance()
 
     # Calls from the app's threads.
 
     def refresh(self, snapshot: RunSnapshot) -> None:
-        """The monitor's tick: follow a new run, pick up waiting pairs, renew the lease, update text."""
+        """The monitor's tick: follow a new run, pick up waiting pairs, give up an idle tab's pair."""
         with self._lock:
             if self._closed:
                 return
             if self.app.active is not self.run:
                 self._follow(self.app.active)
-            if self.annotator is not None and self.run.human:
-                if self.current is None and snapshot.run_id == self.run.run_id and snapshot.session_waiting:
+            if self.annotator is not None and self.run.human and not self.away:
+                if self._lease_left() <= 0:
+                    self._step_away()
+                elif self.current is None and snapshot.run_id == self.run.run_id and snapshot.session_waiting:
                     self._advance()
                 elif self.current is None or self.shown_at is None:
                     self._show()  # the idle text follows the trainer; a rendered clip appears
-                elif time.monotonic() - self.leased_at > self.app.config.lease_seconds / 2:
-                    self._renew()
             self._status.content = self._status_text(snapshot)
 
     def clip_ready(self, query_id: int) -> None:
         """The clip worker finished a clip: show it if this tab waits for it, or for any pair."""
         with self._lock:
-            if self._closed or self.annotator is None or not self.run.human:
+            if self._closed or self.annotator is None or not self.run.human or self.away:
                 return
             if self.current is None:
                 self._advance()
@@ -239,27 +264,40 @@ class LabellingView:
         elif self.annotator is not None:
             self._advance()
 
+    def _lease_left(self) -> float:
+        """Seconds until the lease time has passed since the person's last click or key press."""
+        return self.app.config.lease_seconds - (time.monotonic() - self.active_at)
+
     def _advance(self) -> None:
-        """Lease the next pair and show it (or say why there is none)."""
+        """Lease the next pair, until the lease time after the last click, and show it (or say why
+        there is none). Leases are never renewed: a tab nobody uses must give its pair back."""
+        if self.away:
+            return
         self.current, self.shown_at = None, None
+        if (left := self._lease_left()) <= 0:
+            self._step_away()
+            return
         try:
-            self.current = self.run.store.claim_next(
-                self.run.run_id, self.holder, self.app.config.lease_seconds
-            )
+            self.current = self.run.store.claim_next(self.run.run_id, self.holder, left)
         except StoreError as error:
             self._trouble("Cannot fetch a pair", error)
-        self.leased_at = time.monotonic()
         if self.current is not None:
             self.app.clips.wake()
         self._show()
 
-    def _renew(self) -> None:
-        """Claim again: the store hands back the held pair with its lease extended."""
+    def _step_away(self) -> None:
+        """Nobody clicked for the lease time: give the pair back now and wait for the person."""
         try:
-            self.run.store.claim_next(self.run.run_id, self.holder, self.app.config.lease_seconds)
-            self.leased_at = time.monotonic()
-        except StoreError:
-            pass  # the pair stays on screen; its answer will say if the lease was lost
+            self.run.store.release(self.holder)  # its lease ends now anyway; say so to the queue at once
+        except StoreError as error:
+            self.app.problems.report(str(error))
+        self.away, self.current, self.shown_at = True, None, None
+        self._set_enabled(False)
+        self._continue.visible = True
+        self._clip.content = notice_html(
+            f"Nothing was chosen for {_minutes(self.app.config.lease_seconds)}, so your pair went back to"
+            f" the others. Press “{CONTINUE_LABEL}” when you are back."
+        )
 
     def _trouble(self, what: str, error: StoreError) -> None:
         """Say in the tab what went wrong, and print it once in the terminal."""

@@ -51,6 +51,9 @@ TICK_SECONDS = 0.5
 MAIN_WIDTH, SIDE_WIDTH = 780, 480
 """Pixel widths of the labelling panel (docked left) and the progress panel (docked right)."""
 
+TAB_HOLDER = "tab-"
+"""How every tab's lease holder id starts (then its client id and a random part)."""
+
 CHECKPOINT = "checkpoint.pt"
 """The trainer's checkpoint file in a run directory (`rune.train.CHECKPOINT`; not imported, as
 that would load torch into the server process)."""
@@ -165,6 +168,8 @@ class App:
 
     def _open(self, config: TrainConfig) -> None:
         store = Store.open(config.resolved_run_dir())
+        # A server that was killed left its tabs' leases behind; none of those tabs can answer now.
+        store.release_holders(TAB_HOLDER)
         run = ActiveRun(config, store)
         with self._lock:
             self._stores.append(store)
@@ -268,7 +273,7 @@ class App:
         gui.configure_theme(control_width="large", show_share_button=False)
         gui.main_panel.dock_left()
         gui.main_panel.set_width(MAIN_WIDTH)
-        holder = f"tab-{client.client_id}-{secrets.token_hex(4)}"
+        holder = f"{TAB_HOLDER}{client.client_id}-{secrets.token_hex(4)}"
         labelling = LabellingView(client, self, holder)
         panel = gui.add_panel()
         with panel.add_tab("Progress", viser.Icon.CHART_LINE):

@@ -387,6 +387,23 @@ def oracle_app(tmp_path: Path, segments: list[Segment]) -> Iterator[tuple[App, F
     app.stop()
 
 
+def test_a_restarted_app_gives_back_the_pairs_its_dead_tabs_held(
+    tmp_path: Path, segments: list[Segment]
+) -> None:
+    config = make_run(tmp_path / "run", segments, queries=3, teacher="oracle")
+    with Store.open(tmp_path / "run") as store:  # as a killed server's tab and a teacher left them
+        tab = store.claim_next("run", "tab-3-0a1b2c3d", lease_seconds=300)
+        teacher = store.claim_next("run", "teacher:oracle", lease_seconds=300)
+    assert tab is not None and teacher is not None
+    app = App(ServeConfig(port=0, train=config), launcher=FakeLauncher())
+    app.start()
+    try:
+        assert app.active.store.get_query(tab.id).status == "pending"
+        assert app.active.store.get_query(teacher.id).status == "leased"  # not a tab's: left alone
+    finally:
+        app.stop()
+
+
 def test_a_silent_trainer_death_is_recorded_and_can_be_resumed(oracle_app: tuple[App, FakeLauncher]) -> None:
     app, launcher = oracle_app
     assert app.url.startswith("http://127.0.0.1:") and launcher.configs[0].resume is False

@@ -10,6 +10,7 @@ import json
 import logging
 import shutil
 import sqlite3
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -283,6 +284,31 @@ def test_a_full_disk_is_shown_in_the_tab_and_printed_once(
     assert not [record for record in caplog.records if record.exc_info]
     shown_query(page)  # space again: the tab takes a pair on its own
     page.context.close()
+
+
+def test_a_forgotten_tab_gives_its_pair_back_within_the_lease_time(browser: Any, tmp_path: Path) -> None:
+    lease = 4.0
+    config = make_run(tmp_path / "runs" / "idle", rollout_segments(steps=30), queries=2)
+    serve = ServeConfig(port=0, train=config, clip_width=64, clip_height=64, lease_seconds=lease)
+    app = App(serve, launcher=FakeLauncher())
+    app.start()
+    page = None
+    try:
+        page = open_tab(browser, app, "fay")
+        held, shown = shown_query(page), time.monotonic()
+        with Store.open(app.active.run_dir) as store:
+            assert store.get_query(held).status == "leased"
+            wait_until(lambda: store.get_query(held).status == "pending", timeout=lease + 5)
+            assert time.monotonic() - shown < lease + 1.5  # counted from the click, before it showed
+            page.get_by_text("your pair went back to the others").wait_for(timeout=5_000)
+            page.wait_for_timeout(1500)  # ticks come and go: the forgotten tab claims nothing
+            assert [store.get_query(i).status for i in (1, 2)] == ["pending", "pending"]
+            page.get_by_role("button", name="Continue labelling", exact=True).click()
+            assert shown_query(page) == held and store.get_query(held).status == "leased"
+    finally:
+        if page is not None:
+            page.context.close()
+        app.stop()
 
 
 def test_the_labels_download_as_jsonl(ada: Any, served: tuple[App, FakeLauncher]) -> None:

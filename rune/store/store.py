@@ -511,6 +511,18 @@ class Store:
             self._write(f"UPDATE queries SET status = 'pending' WHERE id IN ({held})", [holder])
             return self._write("DELETE FROM leases WHERE holder = ?", [holder]).rowcount
 
+    def release_holders(self, prefix: str) -> int:
+        """Return every query leased to a holder whose id starts with `prefix`; returns how many.
+
+        A web server that was killed leaves its tabs' leases behind, and nobody can answer them
+        any more: the next server releases them at once instead of waiting for them to expire.
+        """
+        with self.transaction():
+            held = "SELECT query_id FROM leases WHERE substr(holder, 1, ?) = ?"
+            params = [len(prefix), prefix]
+            self._write(f"UPDATE queries SET status = 'pending' WHERE id IN ({held})", params)
+            return self._write("DELETE FROM leases WHERE substr(holder, 1, ?) = ?", params).rowcount
+
     # Labels.
 
     def submit_label(
