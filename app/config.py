@@ -27,7 +27,8 @@ class ServeConfig:
     """Serve the labelling app: people label clips in the browser while RUNE trains on their labels."""
 
     host: str = "127.0.0.1"
-    """Address to listen on; keep 127.0.0.1 unless others on your network should reach it."""
+    """Address to listen on; keep 127.0.0.1 unless others on your network should reach it (anyone
+    who can reach it may then open the page; labelling still needs the printed token)."""
     port: int = 8080
     """Port to listen on (0 picks a free one)."""
     train: Annotated[TrainConfig, tyro.conf.arg(name="", prefix_name=False)] = dataclasses.field(

@@ -335,7 +335,7 @@ class LabellingView:
         if snapshot.status == "finished":
             return "The run is finished: thank you for labelling!"
         if snapshot.status == "failed":
-            return "The trainer has stopped (see Run on the right). Your labels are saved."
+            return "The trainer has stopped; the operator can resume it (Run tab). Your labels are saved."
         phase = snapshot.phase or "starting"
         return f"Nothing to label right now: the trainer is {phase}. {snapshot.next_pairs}"
 

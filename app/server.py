@@ -2,7 +2,9 @@
 
 `App` is the whole application and can be started and stopped inside a test:
 
-- the viser server, one `Tab` per browser tab, built in `on_client_connect`;
+- the viser server behind the access checks of `app.access` (a labeller and an operator token
+  per launch), one `Tab` per browser tab, built in `on_client_connect`; only the operator's tabs
+  get the Run tab (pause, downloads, new runs, resume);
 - the run it serves (`ActiveRun`: configuration and store) and the trainer process training it,
   started through a `TrainerLauncher` (None: the app trains nothing, e.g. in tests);
 - three threads besides viser's: the clip worker (renders pairs ahead), the monitor (reads a
@@ -25,6 +27,16 @@ from pathlib import Path
 
 import viser
 
+from app.access import (
+    AccessTokens,
+    Gate,
+    QuietHandshakes,
+    Role,
+    base_url,
+    connection_role,
+    exposure_warning,
+    start_viser,
+)
 from app.clips import ClipWorker
 from app.config import ServeConfig
 from app.labelling import LabellingView
@@ -73,22 +85,25 @@ class TrainerStatus:
 
 @dataclasses.dataclass(frozen=True)
 class Tab:
-    """One browser tab: its lease holder id and its three views."""
+    """One browser tab: its lease holder id, its role and its views."""
 
     holder: str
     """The tab's lease holder id in the store."""
+    role: Role
+    """What its token lets it do."""
     labelling: LabellingView
     """The labelling view (main panel)."""
     progress: ProgressView
     """The Progress tab of the side panel."""
-    controls: ControlsView
-    """The Run tab of the side panel."""
+    controls: ControlsView | None
+    """The Run tab of the side panel; None in a labeller's tab, which has no Run tab at all."""
 
     def refresh(self, snapshot: RunSnapshot, trainer: TrainerStatus) -> None:
         """Bring every view up to date."""
         self.labelling.refresh(snapshot)
         self.progress.render(snapshot, self.labelling.annotator, self.labelling.labelled)
-        self.controls.render(snapshot, trainer)
+        if self.controls is not None:
+            self.controls.render(snapshot, trainer)
 
 
 class App:
@@ -98,6 +113,8 @@ class App:
         """Prepare the app for `config` (its `train.run_dir` set); `start` starts it."""
         self.config = config
         self._launcher = launcher
+        self.tokens = AccessTokens.generate()
+        """This launch's labeller and operator tokens."""
         self.problems = ProblemLog(log)
         """Store faults and the like, printed once each however often the threads meet them."""
         self.clips = ClipWorker(
@@ -107,6 +124,8 @@ class App:
         self.snapshot = RunSnapshot(config.train.resolved_run_dir().name, exists=False)
         """The run as the monitor last read it."""
         self._tabs: dict[int, Tab] = {}
+        self._roles: dict[int, Role] = {}
+        self._quiet = QuietHandshakes()
         self._stores: list[Store] = []
         self._lock = threading.RLock()
         self._stopping = threading.Event()
@@ -123,8 +142,10 @@ class App:
         """Open the run's store, start the trainer, the clip worker, the monitor and the server."""
         self._open(self.config.train)
         self._start_trainer(self.config.train)
-        self.server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)
+        logging.getLogger("websockets.server").addFilter(self._quiet)
+        self.server = start_viser(self.config.host, self.config.port, Gate(self.tokens, self.config.host))
         self.server.gui.set_panel_label("RUNE labelling")
+        self.server.on_client_connect(self._note_role)  # async: runs, in order, before _connect
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         self.clips.start()
@@ -132,9 +153,17 @@ class App:
 
     @property
     def url(self) -> str:
-        """Where the app listens."""
+        """The labellers' address, with their token."""
+        return f"{self._base_url()}?token={self.tokens.labeller}"
+
+    @property
+    def operator_url(self) -> str:
+        """The operator's address, with the operator token: labelling and the Run tab."""
+        return f"{self._base_url()}?token={self.tokens.operator}"
+
+    def _base_url(self) -> str:
         assert self.server is not None, "start the app first"
-        return f"http://{self.server.get_host()}:{self.server.get_port()}"
+        return base_url(self.server.get_host(), self.server.get_port())
 
     def wait(self) -> None:
         """Block until `stop` (or Ctrl-C, as KeyboardInterrupt)."""
@@ -154,6 +183,7 @@ class App:
             tab.labelling.close()
         if self.server is not None:
             self.server.stop()
+        logging.getLogger("websockets.server").removeFilter(self._quiet)
         if self._trainer is not None:
             self._trainer.stop()  # the monitor has stopped: this exit is not recorded as a death
         for store in self._stores:
@@ -268,7 +298,14 @@ class App:
 
     # Tabs.
 
+    async def _note_role(self, client: viser.ClientHandle) -> None:
+        # Async, so viser runs it on the connection's own task, where the role is known.
+        with self._lock:
+            self._roles[client.client_id] = connection_role()
+
     def _connect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            role = self._roles.pop(client.client_id, "labeller")
         gui = client.gui
         gui.configure_theme(control_width="large", show_share_button=False)
         gui.main_panel.dock_left()
@@ -278,11 +315,13 @@ class App:
         panel = gui.add_panel()
         with panel.add_tab("Progress", viser.Icon.CHART_LINE):
             progress = ProgressView(gui)
-        with panel.add_tab("Run", viser.Icon.SETTINGS):
-            controls = ControlsView(client, self)
+        controls = None
+        if role == "operator":  # a labeller's tab never builds these widgets, so it cannot use them
+            with panel.add_tab("Run", viser.Icon.SETTINGS):
+                controls = ControlsView(client, self)
         panel.dock_right()
         panel.set_width(SIDE_WIDTH)
-        tab = Tab(holder, labelling, progress, controls)
+        tab = Tab(holder, role, labelling, progress, controls)
         with self._lock:
             self._tabs[client.client_id] = tab
         tab.refresh(self.snapshot, self.trainer_status())
@@ -292,6 +331,7 @@ class App:
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
             tab = self._tabs.pop(client.client_id, None)
+            self._roles.pop(client.client_id, None)
         if tab is not None:
             tab.labelling.close()
 
@@ -391,6 +431,20 @@ def prepare(config: ServeConfig) -> ServeConfig:
     )
 
 
+def startup_lines(app: App) -> list[str]:
+    """What `rune serve` prints once the app listens: both addresses, and a warning if it is exposed."""
+    run = app.active
+    teacher = "people in the browser" if run.human else f"the scripted teacher {run.config.teacher!r}"
+    assert app.server is not None, "start the app first"
+    warning = exposure_warning(app.config.host, app.server.get_port())
+    return [
+        f"{app.url}  (run {run.run_id} in {run.run_dir}, labelled by {teacher})",
+        f"operator: {app.operator_url}  (also pauses, downloads and starts runs: keep it to yourself)",
+        *([] if warning is None else [warning]),
+        "Ctrl-C stops the app and its trainer; --resume continues the run later",
+    ]
+
+
 def serve_main(config: ServeConfig) -> int:
     """`rune serve`: run the app until Ctrl-C; 2 with a one-line message on bad options."""
     # MuJoCo fixes its GL backend at its first import, and checking the task imports MetaWorld.
@@ -405,12 +459,10 @@ def serve_main(config: ServeConfig) -> int:
     app = App(config)
     try:
         app.start()
-        run = app.active
-        teacher = "people in the browser" if run.human else f"the scripted teacher {run.config.teacher!r}"
-        print(f"rune serve: {app.url}  (run {run.run_id} in {run.run_dir}, labelled by {teacher})")
-        print("rune serve: Ctrl-C stops the app and its trainer; --resume continues the run later")
+        for line in startup_lines(app):
+            print(f"rune serve: {line}")
         if config.open_browser:
-            webbrowser.open(app.url)
+            webbrowser.open(app.operator_url)
         app.wait()
     except KeyboardInterrupt:
         print("rune serve: stopping; continue this run with --resume", file=sys.stderr)

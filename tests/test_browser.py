@@ -72,15 +72,15 @@ def browser() -> Iterator[Any]:
         browser.close()
 
 
-def open_tab(browser: Any, app: App, name: str | None, dialogs: list[str] | None = None) -> Any:
-    """A new browser context on the app; with a name, labelling started and the first pair shown.
+def open_tab(browser: Any, url: str, name: str | None, dialogs: list[str] | None = None) -> Any:
+    """A new browser context on `url`; with a name, labelling started and the first pair shown.
 
     Every alert, confirm or prompt the page opens is dismissed and its text added to `dialogs`.
     """
     page = browser.new_context(viewport=VIEWPORT).new_page()
     seen = [] if dialogs is None else dialogs
     page.on("dialog", lambda dialog: (seen.append(dialog.message), dialog.dismiss()))
-    page.goto(app.url)
+    page.goto(url)
     page.get_by_role("button", name="Start labelling", exact=True).wait_for(timeout=30_000)
     if name is not None:
         page.locator(NAME_INPUT).fill(name)
@@ -121,7 +121,7 @@ def labels(app: App) -> dict[int, tuple[str, str, str]]:
 
 @pytest.fixture(scope="module")
 def ada(browser: Any, served: tuple[App, FakeLauncher]) -> Iterator[Any]:
-    page = open_tab(browser, served[0], "Ada Lovelace")
+    page = open_tab(browser, served[0].operator_url, "Ada Lovelace")
     close = page.locator(".mantine-Notification-closeButton")  # "software WebGL", from headless Chromium
     if close.count():
         close.first.click()
@@ -186,7 +186,7 @@ def test_two_tabs_never_get_the_same_pair_and_a_closed_tab_returns_its_lease(
     browser: Any, served: tuple[App, FakeLauncher], ada: Any
 ) -> None:
     app, _ = served
-    bob, cyd = open_tab(browser, app, "bob"), open_tab(browser, app, "cyd")
+    bob, cyd = open_tab(browser, app.url, "bob"), open_tab(browser, app.url, "cyd")
     seen = {"ada": [shown_query(ada)], "bob": [shown_query(bob)], "cyd": [shown_query(cyd)]}
     for _ in range(2):
         answer(bob, button="Left is better")
@@ -207,7 +207,7 @@ def test_a_tab_closed_in_the_middle_of_a_label_leaves_the_store_sound(
     browser: Any, served: tuple[App, FakeLauncher], ada: Any
 ) -> None:
     app, _ = served
-    dan = open_tab(browser, app, "dan")
+    dan = open_tab(browser, app.url, "dan")
     held = shown_query(dan)
     dan.wait_for_timeout(300)
     dan.keyboard.press("1")
@@ -224,12 +224,29 @@ def test_a_tab_closed_in_the_middle_of_a_label_leaves_the_store_sound(
     assert answer(ada, button="Left is better") in labels(app)  # the app carries on
 
 
+RUN_CONTROLS = ("Pause training", "Continue training", "Resume training", "Download NPZ", "Start new run")
+
+
+def test_a_labellers_tab_has_no_run_controls(
+    browser: Any, served: tuple[App, FakeLauncher], ada: Any
+) -> None:
+    app, _ = served
+    gus = open_tab(browser, app.url, "gus")
+    assert ada.get_by_role("tab", name="Run").is_visible()  # the operator's tab has them
+    assert gus.get_by_role("tab", name="Run").count() == 0
+    assert all(gus.get_by_role("button", name=name).count() == 0 for name in RUN_CONTROLS)
+    tabs = list(app._tabs.values())  # and the server built none for it: nothing a message could trigger
+    assert {tab.role for tab in tabs if tab.controls is None} == {"labeller"}
+    assert {tab.role for tab in tabs if tab.controls is not None} == {"operator"}
+    gus.context.close()
+
+
 def test_a_name_is_shown_as_the_text_typed_never_as_html(
     browser: Any, served: tuple[App, FakeLauncher]
 ) -> None:
     app, _ = served
     name, dialogs = "<img src=x onerror=alert(1)>", []
-    page = open_tab(browser, app, name, dialogs)
+    page = open_tab(browser, app.url, name, dialogs)
     query = answer(page, button="Left is better")
     page.get_by_text(f"{name}: 1 labels").first.wait_for(timeout=10_000)  # status line, after the label
     assert page.get_by_text(f"{name}: 1 labels in this tab").is_visible()  # the progress panel
@@ -240,7 +257,7 @@ def test_a_name_is_shown_as_the_text_typed_never_as_html(
 
 def test_a_very_long_name_is_cut_to_100_characters(browser: Any, served: tuple[App, FakeLauncher]) -> None:
     app, _ = served
-    page = open_tab(browser, app, "y" * 100_000)
+    page = open_tab(browser, app.url, "y" * 100_000)
     query = answer(page, key="2")
     assert labels(app)[query] == ("right", "y" * 100, "human")
     page.get_by_text(f"{'y' * 100}: 1 labels in this tab").wait_for(timeout=10_000)
@@ -269,7 +286,7 @@ def test_a_full_disk_is_shown_in_the_tab_and_printed_once(
     browser: Any, served: tuple[App, FakeLauncher], caplog: pytest.LogCaptureFixture
 ) -> None:
     app, _ = served
-    page = open_tab(browser, app, "eve")
+    page = open_tab(browser, app.url, "eve")
     store = app.active.store
     store._conn = FullDisk(store._conn)  # type: ignore[assignment]
     try:
@@ -294,7 +311,7 @@ def test_a_forgotten_tab_gives_its_pair_back_within_the_lease_time(browser: Any,
     app.start()
     page = None
     try:
-        page = open_tab(browser, app, "fay")
+        page = open_tab(browser, app.url, "fay")
         held, shown = shown_query(page), time.monotonic()
         with Store.open(app.active.run_dir) as store:
             assert store.get_query(held).status == "leased"
