@@ -27,10 +27,12 @@ this way, `start_viser` refuses to run rather than serve without the checks.
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
 import dataclasses
 import http
 import http.cookies
+import io
 import ipaddress
 import logging
 import secrets
@@ -236,7 +238,9 @@ def start_viser(host: str, port: int, gate: Gate) -> viser.ViserServer:
             gate.handler(handler), *args, process_request=gate.process_request(process_request), **kwargs
         )
 
-    with _SWAP_LOCK:
+    # viser prints a banner with its address but not the token, which the gate refuses: rune serve
+    # prints the addresses that work instead.
+    with _SWAP_LOCK, contextlib.redirect_stdout(io.StringIO()):
         websockets.asyncio.server.serve = serve  # type: ignore[misc,assignment]
         try:
             server = viser.ViserServer(host=host, port=port, verbose=False)

@@ -170,11 +170,15 @@ def test_quiet_handshakes_keeps_the_servers_own_errors() -> None:
     assert quiet.filter(logging.LogRecord("websockets.server", logging.ERROR, __file__, 1, "other", (), None))
 
 
-def test_rune_serve_prints_both_addresses_and_warns_when_exposed(app: App) -> None:
+def test_rune_serve_prints_both_addresses_and_warns_when_exposed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from app.access import exposure_warning
     from app.server import startup_lines
 
-    lines = startup_lines(app)
+    with served(tmp_path) as app:
+        assert "Websocket" not in capsys.readouterr().out  # viser's banner: addresses without the token
+        lines = startup_lines(app)
     assert lines[0].startswith(f"{app.url}  (run demo in ")
     assert app.operator_url in lines[1] and not any("warning" in line for line in lines)
     for host in ("127.0.0.1", "localhost", "::1", "127.0.0.2"):
