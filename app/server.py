@@ -43,6 +43,7 @@ from app.labelling import LabellingView
 from app.messages import ProblemLog, plain
 from app.panels import ControlsView, ProgressView
 from app.runs import ActiveRun, FormError, check_config
+from app.session import LabellingSession
 from app.stats import RunSnapshot, SnapshotReader
 from app.trainer_process import (
     SpawnedTrainer,
@@ -311,7 +312,10 @@ class App:
         gui.main_panel.dock_left()
         gui.main_panel.set_width(MAIN_WIDTH)
         holder = f"{TAB_HOLDER}{client.client_id}-{secrets.token_hex(4)}"
-        labelling = LabellingView(client, self, holder)
+        session = LabellingSession(
+            lambda: self.active, holder, self.config.lease_seconds, self.clips, self.problems
+        )
+        labelling = LabellingView(client, session)
         panel = gui.add_panel()
         with panel.add_tab("Progress", viser.Icon.CHART_LINE):
             progress = ProgressView(gui)
