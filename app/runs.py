@@ -10,6 +10,7 @@ from rune.config import ConfigError, Method, TrainConfig, validate
 from rune.envs import UnknownTaskError, check_task
 from rune.render.views import task_view
 from rune.store import Store
+from teachers import check_teacher
 
 METHODS: tuple[str, ...] = get_args(Method)
 """Method names the new-run form offers."""
@@ -58,6 +59,7 @@ def check_config(config: TrainConfig) -> None:
     try:
         check_task(config.task)
         validate(config)
+        check_teacher(config)
     except (UnknownTaskError, ConfigError) as error:
         raise FormError(str(error)) from None
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import secrets
+import signal
 import sys
 import tempfile
 import threading
@@ -449,6 +450,10 @@ def startup_lines(app: App) -> list[str]:
     ]
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def serve_main(config: ServeConfig) -> int:
     """`rune serve`: run the app until Ctrl-C; 2 with a one-line message on bad options."""
     # MuJoCo fixes its GL backend at its first import, and checking the task imports MetaWorld.
@@ -460,6 +465,8 @@ def serve_main(config: ServeConfig) -> int:
     except (FormError, StoreError) as error:
         print(f"rune serve: {error}", file=sys.stderr)
         return 2
+    # SIGTERM (a service manager, `kill`) stops the app as Ctrl-C does: the trainer child with it.
+    signal.signal(signal.SIGTERM, _interrupt)
     app = App(config)
     try:
         app.start()

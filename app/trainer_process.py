@@ -8,10 +8,14 @@ code) the app records the exit for it, so the store always tells the truth about
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import multiprocessing
+import os
 import signal
+import sys
 import threading
+import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Protocol
@@ -36,8 +40,38 @@ TrainerLauncher = Callable[[TrainConfig], TrainerHandle]
 """Starts a trainer for a run configuration; `App` takes one so tests can swap it."""
 
 
+PARENT_POLL_SECONDS = 1.0
+"""How often the trainer child checks that its server is still alive."""
+
+
+def exit_with_parent(parent_pid: int) -> None:
+    """End this process (SIGTERM) when the process `parent_pid` dies, however it dies.
+
+    On Linux the kernel sends the signal (`PR_SET_PDEATHSIG`); a watchdog thread covers other
+    systems and the moment before the request took effect. Without this a SIGKILLed server would
+    leave its trainer training on as an orphan, at full CPU, and holding the run's lock.
+    """
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_SECONDS)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="rune-parent-watch", daemon=True).start()
+
+
+PR_SET_PDEATHSIG = 1
+"""prctl(2)'s option that asks for a signal when the parent process dies."""
+
+
 def train_in_child(config: TrainConfig) -> None:
     """The child process's entry point: run or resume `config` to its end."""
+    parent = multiprocessing.parent_process()
+    if parent is not None and parent.pid is not None:
+        exit_with_parent(parent.pid)
     # Ctrl-C in the terminal reaches the whole process group; the server decides when the
     # trainer stops, so an interrupted `rune serve` does not mark its run failed.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -51,9 +85,10 @@ def train_in_child(config: TrainConfig) -> None:
 
     select_backend()  # before anything imports mujoco: a scripted teacher may render
     from rune.train import run_training
+    from teachers import labeller_for
 
     # The app shows the trainer's progress; a progress bar would only scroll the server's terminal.
-    run_training(dataclasses.replace(config, progress=False))
+    run_training(dataclasses.replace(config, progress=False), labeller_for)
 
 
 class SpawnedTrainer:

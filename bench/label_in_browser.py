@@ -46,7 +46,7 @@ BUTTONS = {
 
 def start_serve(out: Path, port: int, options: list[str]) -> tuple[subprocess.Popen[bytes], str, str]:
     """`rune serve` in a subprocess logging to `out/serve.log`; returns it, its URL and the run's id."""
-    command = [sys.executable, "-m", "rune", "serve", "--port", str(port), "--run-dir", str(out / "run")]
+    command = [sys.executable, "-m", "app", "serve", "--port", str(port), "--run-dir", str(out / "run")]
     log = (out / "serve.log").open("wb")
     serve = subprocess.Popen([*command, *options], stdout=log, stderr=subprocess.STDOUT)
     while serve.poll() is None:

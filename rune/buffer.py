@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from rune.files import atomic_write
 from rune.sac import Batch
 from rune.types import Segment, TaskState
 
@@ -173,14 +174,12 @@ class ReplayBuffer:
 
     def save(self, path: Path) -> None:
         """Write the filled part of the buffer atomically (for resuming a run)."""
-        tmp = path.with_name(path.name + ".tmp.npz")
         arrays = {name: getattr(self, name)[: self.size] for name in self.FIELDS}
         tasks = {f"task_{e}_{k}": v for e, ts in self.task_states.items() for k, v in ts.to_arrays().items()}
         counters = np.array(
             [self.cursor, self.size, self.total_added, self.spec.capacity, self.labelled_until]
         )
-        np.savez(tmp, counters=counters, **arrays, **tasks)  # type: ignore[arg-type]
-        tmp.replace(path)
+        atomic_write(path, lambda tmp: np.savez(tmp, counters=counters, **arrays, **tasks), suffix=".tmp.npz")  # type: ignore[arg-type]
 
     def load(self, path: Path) -> None:
         """Read a buffer written by `save` into this one (same spec)."""

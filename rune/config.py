@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Literal
 
@@ -57,9 +59,10 @@ class TrainConfig:
     resume: bool = False
     """Continue the run in run_dir from its last checkpoint."""
     seed_steps: int = 1000
-    """Uniformly random steps before any learning."""
+    """Uniformly random steps before any learning (SAC; `--algo ppo` reads `--ppo.unsup-steps`)."""
     unsup_steps: int = 9000
-    """Steps of unsupervised pre-training on the k-NN state-entropy reward."""
+    """Steps of unsupervised pre-training on the k-NN state-entropy reward (SAC; `--algo ppo`
+    reads `--ppo.unsup-steps`)."""
     session_interval: int = 10_000
     """Environment steps between feedback sessions."""
     session_size: int = 50
@@ -80,15 +83,17 @@ class TrainConfig:
     """SAC gradient steps on the learned reward right after PEBBLE's critic reset, before the next
     environment step (B-Pref's `reset_update`)."""
     reward_epochs: int = 10
-    """Most epochs of reward-model training per session."""
+    """Most epochs of reward-model training per session (SAC; `--algo ppo` reads
+    `--ppo.reward-epochs`)."""
     reward_accuracy_stop: float = 0.97
     """Stop reward training early once the members' mean training accuracy reaches this (B-Pref: 0.97)."""
     reward_batch_size: int = 128
     """Minibatch size of reward-model training."""
     beta0: float = 0.05
-    """Initial weight of the intrinsic reward."""
+    """Initial weight of the intrinsic reward (SAC; `--algo ppo` reads `--ppo.beta0`)."""
     rho: float = 1e-5
-    """Decay rate of the intrinsic weight: beta_t = beta0 * (1 - rho)^t."""
+    """Decay rate of the intrinsic weight: beta_t = beta0 * (1 - rho)^t (SAC; `--algo ppo` reads
+    `--ppo.rho`)."""
     knn_k: int = 5
     """k of the k-NN state-entropy reward (pre-training and the statent baseline)."""
     eval_every: int = 10_000
@@ -99,6 +104,9 @@ class TrainConfig:
     """Random-policy transitions on which the EPIC distance to the true reward is measured; 0: off."""
     checkpoint_every: int = 10_000
     """Environment steps between checkpoints (also written at every feedback session)."""
+    checkpoint_minutes: float = 5.0
+    """Minutes of wall time after which a checkpoint is written even between `checkpoint_every`
+    steps, so a killed run loses at most this much work."""
     max_episode_steps: int = 500
     """Episode time limit (MetaWorld's is 500)."""
     label_timeout: float = 0.0
@@ -114,6 +122,20 @@ class TrainConfig:
     ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     """PPO hyperparameters (with `--algo ppo`)."""
 
+    def first_session_step(self) -> int:
+        """Environment step of the first feedback session: the end of pre-training."""
+        if self.algo == "ppo":
+            return self.ppo.unsup_steps
+        return self.seed_steps + self.unsup_steps
+
+    def reward_update_epochs(self) -> int:
+        """Most epochs of reward training per session for this run's algorithm."""
+        return self.ppo.reward_epochs if self.algo == "ppo" else self.reward_epochs
+
+    def bonus_weight(self) -> tuple[float, float]:
+        """(beta0, rho) of the intrinsic reward's weight for this run's algorithm."""
+        return (self.ppo.beta0, self.ppo.rho) if self.algo == "ppo" else (self.beta0, self.rho)
+
     def resolved_run_dir(self) -> Path:
         """The run directory, defaulted from task, method and seed."""
         return self.run_dir or Path("runs") / f"{self.task}-{self.method}-s{self.seed}"
@@ -123,8 +145,24 @@ class ConfigError(ValueError):
     """A run configuration that cannot work; the message names the option and a fix."""
 
 
+def _numbers(config: object, prefix: str = "") -> Iterator[tuple[str, float]]:
+    """Every float option of `config` and of its nested configs, by flag name."""
+    for field in dataclasses.fields(config):  # type: ignore[arg-type]
+        value = getattr(config, field.name)
+        flag = prefix + field.name.replace("_", "-")
+        if dataclasses.is_dataclass(value):
+            yield from _numbers(value, flag + ".")
+        elif isinstance(value, float):
+            yield flag, value
+
+
 def validate(config: TrainConfig) -> None:
     """Reject option values that would fail later or silently do nothing."""
+    for flag, value in _numbers(config):
+        if not math.isfinite(value):
+            raise ConfigError(f"--{flag} must be a finite number, got {value}")
+    if config.checkpoint_minutes <= 0:
+        raise ConfigError(f"--checkpoint-minutes must be positive, got {config.checkpoint_minutes}")
     positive = {
         "steps": config.steps, "session-interval": config.session_interval,
         "session-size": config.session_size, "segment-length": config.segment_length,
@@ -150,16 +188,14 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(
             f"--segment-length {config.segment_length} exceeds the episode length {config.max_episode_steps}"
         )
-    if not 0 <= config.rho < 1 or config.beta0 < 0:
-        raise ConfigError("--rho must lie in [0, 1) and --beta0 must not be negative")
+    beta0, rho = config.bonus_weight()
+    flag = "--ppo." if config.algo == "ppo" else "--"
+    if not 0 <= rho < 1 or not beta0 >= 0:  # NaN fails both
+        raise ConfigError(f"{flag}rho must lie in [0, 1) and {flag}beta0 must not be negative")
     from rune.selectors import SELECTORS
-    from teachers import TEACHERS
 
     if config.selector not in SELECTORS:
         raise ConfigError(f"unknown --selector {config.selector!r}: choose one of {', '.join(SELECTORS)}")
-    if config.teacher != "human" and config.teacher not in TEACHERS:
-        names = ", ".join([*TEACHERS, "human"])
-        raise ConfigError(f"unknown --teacher {config.teacher!r}: choose one of {names}")
 
 
 def _validate_ppo(config: TrainConfig) -> None:
@@ -172,10 +208,10 @@ def _validate_ppo(config: TrainConfig) -> None:
     p = config.ppo
     positive = {
         "rollout-steps": p.rollout_steps, "minibatch-size": p.minibatch_size, "epochs": p.epochs,
-        "unsup-epochs": p.unsup_epochs, "lr": p.lr,
+        "unsup-epochs": p.unsup_epochs, "lr": p.lr, "reward-epochs": p.reward_epochs,
     }  # fmt: skip
     for name, value in positive.items():
         if value <= 0:
             raise ConfigError(f"--ppo.{name} must be positive, got {value}")
-    if config.seed_steps + config.unsup_steps <= config.knn_k:
-        raise ConfigError(f"--seed-steps + --unsup-steps must exceed --knn-k ({config.knn_k})")
+    if p.unsup_steps <= config.knn_k:
+        raise ConfigError(f"--ppo.unsup-steps must exceed --knn-k ({config.knn_k})")

@@ -32,7 +32,6 @@ import datetime
 import functools
 import json
 import math
-import os
 import sys
 import zipfile
 from collections.abc import Callable, Iterator, Sequence
@@ -41,7 +40,8 @@ from typing import IO, Any, cast
 
 import numpy as np
 
-from rune.store import NewQuery, Run, Store, StoreError
+from rune.files import atomic_write
+from rune.store import NewQuery, Run, Store, StoreError, store_path
 from rune.types import CHOICE_TO_LABEL, Choice, Label, Query, Segment, Source, TaskState
 
 DATASET_SCHEMA_VERSION = 1
@@ -229,19 +229,15 @@ def _check_shapes(pairs: list[_Pair], what: str) -> None:
 
 def _write_atomically(out: Path, write: Callable[[IO[bytes]], object]) -> None:
     """Write through a temporary file beside `out`, so a failed export leaves no half-written file."""
-    temporary = out.with_name(f".{out.name}.tmp")
-    try:
+
+    def write_file(temporary: Path) -> None:
         with open(temporary, "wb") as file:
             write(file)
-        os.replace(temporary, out)
-    except BaseException as error:
-        with contextlib.suppress(OSError):
-            temporary.unlink(missing_ok=True)
-        if isinstance(error, OSError):
-            raise DatasetError(
-                f"cannot write {out}: {error.strerror or error}: choose a writable path"
-            ) from None
-        raise
+
+    try:
+        atomic_write(out, write_file)
+    except OSError as error:
+        raise DatasetError(f"cannot write {out}: {error.strerror or error}: choose a writable path") from None
 
 
 def _write_npz(pairs: list[_Pair], meta: DatasetMeta, out: Path) -> int:
@@ -415,11 +411,23 @@ def _read_jsonl(path: Path) -> tuple[DatasetMeta, list[_Pair]]:
             meta = meta or _parse_meta(
                 {**record, "segment_length": len(record["obs0"]), "created_at": ""}, path
             )
-        except (KeyError, TypeError, ValueError, AttributeError) as error:
+        except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as error:
             raise _malformed(f"{path} line {number}", error) from None
+        except RecursionError:
+            raise DatasetError(
+                f"{path} line {number} is nested too deeply to be a dataset: pass a file `rune export` wrote"
+            ) from None
     assert meta is not None
     _check_shapes(pairs, str(path))
     return dataclasses.replace(meta, created_at=max(pair.label.created_at for pair in pairs)), pairs
+
+
+def _sqlite_int(value: Any, name: str) -> int:
+    """`value` as an integer SQLite can store (64 bits, signed)."""
+    number = int(value)
+    if not -(2**63) <= number < 2**63:
+        raise OverflowError(f"{name} {number} does not fit in 64 bits")
+    return number
 
 
 def _number(value: Any) -> float:
@@ -456,11 +464,11 @@ def _jsonl_pair(record: dict[str, Any]) -> _Pair:
         )
 
     query = Query(
-        id=int(record["query_id"]),
+        id=_sqlite_int(record["query_id"], "query_id"),
         run_id=str(record["run_id"]),
-        session=int(record["session"]),
-        segment0_id=int(record["segment0_id"]),
-        segment1_id=int(record["segment1_id"]),
+        session=_sqlite_int(record["session"], "session"),
+        segment0_id=_sqlite_int(record["segment0_id"], "segment0_id"),
+        segment1_id=_sqlite_int(record["segment1_id"], "segment1_id"),
         score=_number(record.get("score")),
         mean_pref=_number(record.get("mean_pref", 0.5)),
         disagreement=_number(record.get("disagreement", 0.0)),
@@ -545,11 +553,27 @@ def import_dataset(path: Path, run_dir: Path, run_id: str | None = None) -> int:
     """
     meta, pairs = _read_records(Path(path))
     run_id = meta.run_id if run_id is None else run_id
-    with Store.open(run_dir) as store, store.transaction():
-        _prepare_run(store, run_id, meta, Path(path))
-        _write_pairs(store, run_id, pairs)
-        store.add_event(run_id, "import", f"imported {_count(len(pairs), 'label')} from {path}")
+    created = [p for p in (Path(run_dir), store_path(run_dir)) if not p.exists()]
+    try:
+        with Store.open(run_dir) as store, store.transaction():
+            _prepare_run(store, run_id, meta, Path(path))
+            _write_pairs(store, run_id, pairs)
+            store.add_event(run_id, "import", f"imported {_count(len(pairs), 'label')} from {path}")
+    except BaseException:
+        _remove_created(created)  # a refused import leaves nothing behind it did not find
+        raise
     return len(pairs)
+
+
+def _remove_created(paths: list[Path]) -> None:
+    """Remove the store (with its WAL files) and the directory an import created, newest first."""
+    for path in reversed(paths):
+        if path.is_dir():
+            with contextlib.suppress(OSError):
+                path.rmdir()  # only if empty: it held nothing but the removed store
+        else:
+            for part in (path, path.with_name(path.name + "-wal"), path.with_name(path.name + "-shm")):
+                part.unlink(missing_ok=True)
 
 
 def _prepare_run(store: Store, run_id: str, meta: DatasetMeta, path: Path) -> None:
@@ -598,6 +622,9 @@ def _run_command(command: str, action: Callable[[], str]) -> int:
         message = action()
     except (StoreError, DatasetError) as error:
         print(f"rune {command}: error: {error}", file=sys.stderr)
+        return 1
+    except OSError as error:
+        print(f"rune {command}: error: {error.strerror or error}: {error.filename or ''}", file=sys.stderr)
         return 1
     print(message)
     return 0

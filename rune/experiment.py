@@ -28,9 +28,12 @@ import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from rune.config import PPO_METHODS, ConfigError, Method, TrainConfig, validate
+
+if TYPE_CHECKING:
+    from rune.train import LabellerFactory
 
 Algo = Literal["sac", "ppo"]
 CellState = Literal["new", "finished", "resume", "restart"]
@@ -39,6 +42,7 @@ METRICS_CSV = "metrics.csv"
 """A run directory's metrics file (`rune.train.METRICS_CSV`, named here to keep this import light)."""
 SUCCESS = "eval/success_rate"
 RETURN = "eval/return"
+TRAIN_SUCCESS = "train/success"
 
 LABELS: dict[tuple[str, str], str] = {
     ("sac", "pebble"): "PEBBLE",
@@ -155,25 +159,28 @@ def cell_state(run_dir: Path) -> CellState:
 
     A run that died before its first checkpoint has nothing to resume: it starts again.
     """
-    from rune.store import Store
+    from rune.store import Store, StoreError
     from rune.train import CHECKPOINT
 
     if not (run_dir / "store.sqlite").exists():
         return "restart" if run_dir.exists() else "new"
-    with Store.open(run_dir, create=False) as store:
-        run = store.get_run(run_dir.name)
+    try:
+        with Store.open(run_dir, create=False) as store:
+            run = store.get_run(run_dir.name)
+    except StoreError:  # an empty or unreadable store: the run never got going
+        return "restart"
     if run is not None and run.status == "finished":
         return "finished"
     return "resume" if run is not None and (run_dir / CHECKPOINT).exists() else "restart"
 
 
-def train_cell(config: TrainConfig) -> Outcome:
+def train_cell(config: TrainConfig, labeller_factory: LabellerFactory) -> Outcome:
     """Train one cell to the end in this process (the function workers run)."""
     from rune.train import run_training
 
     start = time.monotonic()
     try:
-        run_training(config)
+        run_training(config, labeller_factory)
     except Exception as error:
         return Outcome(one_line(error), time.monotonic() - start)
     return Outcome(None, time.monotonic() - start)
@@ -183,12 +190,14 @@ Report = Callable[[TrainConfig, Outcome], None]
 """Called once per cell as it ends."""
 
 
-def run_local(configs: Sequence[TrainConfig], workers: int, report: Report) -> None:
+def run_local(
+    configs: Sequence[TrainConfig], workers: int, report: Report, labeller_factory: LabellerFactory
+) -> None:
     """Train `configs` in `workers` spawned processes, a fresh process per cell."""
     context = multiprocessing.get_context("spawn")
     pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, max_tasks_per_child=1)
     try:
-        futures = {pool.submit(train_cell, c): c for c in configs}
+        futures = {pool.submit(train_cell, c, labeller_factory): c for c in configs}
         for future in concurrent.futures.as_completed(futures):
             try:
                 outcome = future.result()
@@ -237,7 +246,9 @@ def check_fits(need: dict[str, float], nodes: Sequence[dict[str, float]]) -> Non
     )
 
 
-def run_ray(configs: Sequence[TrainConfig], address: str, report: Report) -> None:
+def run_ray(
+    configs: Sequence[TrainConfig], address: str, report: Report, labeller_factory: LabellerFactory
+) -> None:
     """Train `configs` as Ray tasks, a fresh worker process per cell, each asking for `ray_resources`.
 
     A task is never retried: a retry would start the run again over its own directory. A worker that
@@ -257,7 +268,7 @@ def run_ray(configs: Sequence[TrainConfig], address: str, report: Report) -> Non
             check_fits(need, nodes)
         task = ray.remote(max_calls=1, max_retries=0)(train_cell)
         pending = {
-            task.options(num_cpus=need["CPU"], num_gpus=need["GPU"]).remote(c): c
+            task.options(num_cpus=need["CPU"], num_gpus=need["GPU"]).remote(c, labeller_factory): c
             for c, need in zip(configs, needs, strict=True)
         }
         while pending:
@@ -295,6 +306,48 @@ def _number(text: str) -> float:
     return _FLAGS[text] if text in _FLAGS else float(text)
 
 
+FINAL_EVALUATIONS = 3
+"""The results protocol: a run's final success rate is the mean over its last 3 evaluations."""
+
+PROTOCOL_EPISODES = 10
+"""Evaluation episodes the results protocol asks for at least."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FinalResult:
+    """A finished run's outcome in the results protocol, declared before any run.
+
+    Over the last `FINAL_EVALUATIONS` evaluations: the deterministic policy's mean success rate
+    and true return, and beside them the success rate of the training episodes (the stochastic
+    policy, as it explored) that ended over the same span, that is after the evaluation before
+    those three (or from the start).
+    """
+
+    success: float
+    """Mean success rate of the last evaluations."""
+    ret: float
+    """Mean true return of the last evaluations."""
+    train_success: float
+    """Fraction of the training episodes over the same span that succeeded (NaN if none ended)."""
+
+    @classmethod
+    def of(cls, metrics: dict[str, dict[int, float]]) -> FinalResult | None:
+        """The run's final result, or None when it has fewer than `FINAL_EVALUATIONS` evaluations."""
+        success = metrics.get(SUCCESS, {})
+        steps = sorted(success)
+        if len(steps) < FINAL_EVALUATIONS:
+            return None
+        last = steps[-FINAL_EVALUATIONS:]
+        since = steps[-FINAL_EVALUATIONS - 1] if len(steps) > FINAL_EVALUATIONS else 0
+        returns = metrics.get(RETURN, {})
+        train = [v for step, v in metrics.get(TRAIN_SUCCESS, {}).items() if since < step <= last[-1]]
+        return cls(
+            success=sum(success[s] for s in last) / len(last),
+            ret=sum(returns[s] for s in last if s in returns) / max(1, sum(s in returns for s in last)),
+            train_success=sum(train) / len(train) if train else float("nan"),
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class CellResult:
     """What a cell's run directory says about it."""
@@ -306,10 +359,10 @@ class CellResult:
     metrics: dict[str, dict[int, float]]
     """Its metrics, name -> {step: value}."""
 
-    def final(self, name: str) -> float | None:
-        """The metric's value at the last step it was logged (the final evaluation), if finished."""
-        series = self.metrics.get(name)
-        return series[max(series)] if self.finished and series else None
+    @property
+    def final(self) -> FinalResult | None:
+        """The run's result in the results protocol, once it has finished."""
+        return FinalResult.of(self.metrics) if self.finished else None
 
 
 def collect_results(config: ExperimentConfig) -> list[CellResult]:
@@ -345,18 +398,19 @@ def _cell_text(values: Sequence[float], digits: int) -> str:
 
 
 def summary_table(results: Sequence[CellResult]) -> str:
-    """Markdown table: final success rate and true return per (task, feedback, method), over seeds."""
+    """Markdown table of the results protocol per (task, feedback, method): mean ± sample std over
+    the finished seeds of each run's `FinalResult`."""
     lines = [
-        "| Task | Feedback | Method | Success rate | Return | Seeds |",
-        "|---|---:|---|---:|---:|---:|",
+        "| Task | Feedback | Method | Success rate | Training success | Return | Seeds |",
+        "|---|---:|---|---:|---:|---:|---:|",
     ]
     for (task, feedback, label), group in _groups(results).items():
-        success = [v for r in group if (v := r.final(SUCCESS)) is not None]
-        returns = [v for r in group if (v := r.final(RETURN)) is not None]
-        done = sum(r.finished for r in group)
+        finals = [f for r in group if (f := r.final) is not None]
+        train = [f.train_success for f in finals if f.train_success == f.train_success]  # NaN-free
+        success, returns = [f.success for f in finals], [f.ret for f in finals]
         lines.append(
-            f"| {task} | {feedback} | {label} | {_cell_text(success, 2)} | {_cell_text(returns, 0)} | "
-            f"{done}/{len(group)} |"
+            f"| {task} | {feedback} | {label} | {_cell_text(success, 2)} | {_cell_text(train, 2)} | "
+            f"{_cell_text(returns, 0)} | {len(finals)}/{len(group)} |"
         )
     return "\n".join(lines)
 
@@ -416,9 +470,13 @@ def write_summary(config: ExperimentConfig) -> str:
     text = "\n".join([
         "# Experiment summary",
         "",
-        f"Success rate and true return of the deterministic policy over {base.eval_episodes} evaluation "
-        f"episodes at the end of training ({base.steps} environment steps), mean ± sample std over "
-        f"seeds; teacher `{base.teacher}`.",
+        f"Results protocol: a run's success rate and true return are those of the deterministic policy "
+        f"averaged over its last {FINAL_EVALUATIONS} evaluations ({base.eval_episodes} episodes each, "
+        f"every {base.eval_every} environment steps, {base.steps} in all"
+        f"{'' if base.eval_episodes >= PROTOCOL_EPISODES else f'; the protocol asks {PROTOCOL_EPISODES}'});"
+        f" training success is the share of training episodes that succeeded over the same span. Each "
+        f"cell is the mean ± sample std over its finished seeds (the Seeds column); teacher "
+        f"`{base.teacher}`.",
         "",
         summary_table(results),
         "",
@@ -481,7 +539,7 @@ def _pending(config: ExperimentConfig) -> tuple[list[TrainConfig], int]:
     return todo, finished
 
 
-def _train(config: ExperimentConfig) -> int:
+def _train(config: ExperimentConfig, labeller_factory: LabellerFactory) -> int:
     """Train every unfinished cell; return how many failed."""
     todo, finished = _pending(config)
     print(f"rune experiment: {len(todo)} runs to train, {finished} already finished, in {config.out}")
@@ -497,21 +555,25 @@ def _train(config: ExperimentConfig) -> int:
         failures += outcome.error is not None
 
     if todo and config.ray_address is not None:
-        run_ray(todo, config.ray_address, report)
+        run_ray(todo, config.ray_address, report, labeller_factory)
     elif todo:
-        run_local(todo, min(config.workers, len(todo)), report)
+        run_local(todo, min(config.workers, len(todo)), report, labeller_factory)
     return failures
 
 
-def experiment_main(config: ExperimentConfig) -> int:
-    """`rune experiment`: train the grid's unfinished cells, then write and print the summary."""
+def experiment_main(config: ExperimentConfig, labeller_factory: LabellerFactory) -> int:
+    """`rune experiment`: train the grid's unfinished cells, then write and print the summary.
+
+    `labeller_factory` builds each cell's scripted teacher; it must be a module-level function, as
+    it travels to the worker processes (and Ray's) by name.
+    """
     from rune.envs import UnknownTaskError
 
     # Absolute, so the run directories mean the same to every worker (Ray's run elsewhere).
     config = dataclasses.replace(config, out=config.out.absolute())
     try:
         _check(config)
-        failures = 0 if config.summary_only else _train(config)
+        failures = 0 if config.summary_only else _train(config, labeller_factory)
     except (UnknownTaskError, ConfigError, RayClusterError) as error:
         print(f"rune experiment: {error}", file=sys.stderr)
         return 2

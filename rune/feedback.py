@@ -101,7 +101,7 @@ class FeedbackLoop:
             return None
         c = self.config
         return self.ensemble.train(
-            data, c.reward_epochs, c.reward_batch_size, c.reward_accuracy_stop, rng=self.rng
+            data, c.reward_update_epochs(), c.reward_batch_size, c.reward_accuracy_stop, rng=self.rng
         )
 
     def relabel(self, buffer: ReplayBuffer, version: int) -> None:

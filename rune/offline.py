@@ -11,16 +11,34 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+import tyro
 
 from rune.dataset import DatasetError, load_dataset
+from rune.files import atomic_write
 from rune.reward_model import RewardEnsemble, RewardTrainStats
 
-if TYPE_CHECKING:
-    from rune.cli import FitRewardArgs
+
+@dataclasses.dataclass(frozen=True)
+class FitRewardConfig:
+    """Fit a reward ensemble to an exported dataset (.npz or .jsonl) and save it."""
+
+    path: tyro.conf.Positional[Path]
+    """A dataset written by `rune export`."""
+    out: Path = Path("reward.pt")
+    """Where to write the ensemble's weights (`torch.load`-able, see `load_reward`)."""
+    ensemble_size: int = 3
+    """Members of the ensemble."""
+    epochs: int = 200
+    """Most passes over the training pairs."""
+    accuracy_stop: float = 0.97
+    """Stop once the members' mean training accuracy reaches this."""
+    holdout: float = 0.1
+    """Fraction of pairs kept aside to measure accuracy on pairs the model never saw."""
+    seed: int = 0
+    """Seed of the split, the initial weights and the shuffling."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,7 +51,7 @@ class FitResult:
     """Fraction of held-out decisive pairs the ensemble mean ranks on the labelled side (NaN: none)."""
 
 
-def fit_reward(args: FitRewardArgs) -> tuple[RewardEnsemble, FitResult]:
+def fit_reward(args: FitRewardConfig) -> tuple[RewardEnsemble, FitResult]:
     """Split, train and evaluate an ensemble on the dataset at `args.path`."""
     data = load_dataset(args.path)
     rng = np.random.default_rng(args.seed)
@@ -69,24 +87,28 @@ def holdout_accuracy(
 def save_reward(ensemble: RewardEnsemble, path: Path) -> None:
     """Write the ensemble with the sizes needed to rebuild it."""
     sizes = {"obs_dim": ensemble.obs_dim, "act_dim": ensemble.act_dim, "n_members": ensemble.n_members}
-    torch.save({"sizes": sizes, "state": ensemble.state_dict()}, path)
+    atomic_write(path, lambda tmp: torch.save({"sizes": sizes, "state": ensemble.state_dict()}, tmp))
 
 
 def load_reward(path: Path, device: torch.device | None = None) -> RewardEnsemble:
     """Read an ensemble written by `save_reward` (or `rune fit-reward`)."""
-    saved = torch.load(path, map_location=device or "cpu", weights_only=False)
+    saved = torch.load(path, map_location=device or "cpu", weights_only=True)
     ensemble = RewardEnsemble(**saved["sizes"], device=device or torch.device("cpu"))
     ensemble.load_state_dict(saved["state"])
     return ensemble
 
 
-def fit_reward_main(args: FitRewardArgs) -> int:
+def fit_reward_main(args: FitRewardConfig) -> int:
     """`rune fit-reward`: one line of result, or one line of error."""
     try:
         ensemble, result = fit_reward(args)
         save_reward(ensemble, args.out)
-    except (DatasetError, OSError, ValueError) as error:
+    except (DatasetError, ValueError) as error:
         print(f"rune fit-reward: error: {error}", file=sys.stderr)
+        return 1
+    except OSError as error:
+        where = f" ({error.filename})" if error.filename else ""
+        print(f"rune fit-reward: error: {error.strerror or error}{where}", file=sys.stderr)
         return 1
     train = result.train
     print(

@@ -70,6 +70,17 @@ class PPOConfig:
     """Bound of the normalised observations."""
     normalize_advantages: bool = True
     """Standardise advantages within each minibatch."""
+    unsup_steps: int = 32_000
+    """Steps of unsupervised pre-training, the seed steps included (B-Pref's `unsuper_step`); with
+    `--algo ppo` this replaces `--seed-steps` + `--unsup-steps`."""
+    reward_epochs: int = 50
+    """Most epochs of reward-model training per session (the `re_update` of B-Pref's PrefPPO
+    MetaWorld scripts); with `--algo ppo` this replaces `--reward-epochs`."""
+    beta0: float = 0.01
+    """Initial weight of RUNE's bonus (the paper's PrefPPO + RUNE: 0.01); replaces `--beta0`."""
+    rho: float = 0.0
+    """Decay of RUNE's weight, beta_t = beta0 * (1 - rho)^t (the paper's PrefPPO + RUNE: 0, a
+    constant beta); replaces `--rho`."""
 
 
 @dataclasses.dataclass(frozen=True)

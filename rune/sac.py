@@ -17,6 +17,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from rune.files import atomic_write
 from rune.nets import StackedMLP
 
 LOG_NORMAL_AND_SQUASH = 0.5 * math.log(2 * math.pi) + 2 * math.log(2.0)
@@ -269,10 +270,8 @@ class SAC:
 
     def save(self, path: Path) -> None:
         """Write a checkpoint atomically."""
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        torch.save(self.state_dict(), tmp)
-        tmp.replace(path)
+        atomic_write(path, lambda tmp: torch.save(self.state_dict(), tmp))
 
     def load(self, path: Path) -> None:
         """Read a checkpoint written by `save`."""
-        self.load_state_dict(torch.load(path, map_location=self.device, weights_only=False))
+        self.load_state_dict(torch.load(path, map_location=self.device, weights_only=True))

@@ -9,9 +9,12 @@ directory.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
+import pickle
+import sqlite3
 import sys
 import time
 from collections.abc import Callable
@@ -27,8 +30,10 @@ from rune.config import ConfigError, TrainConfig, validate
 from rune.envs import MetaWorldEnv, UnknownTaskError, check_task
 from rune.epic import Coverage, coverage_from_random_policy, epic_distance_to_true
 from rune.feedback import FeedbackLoop, reward_metrics
+from rune.files import atomic_write
 from rune.intrinsic import ExponentialDecay, IntrinsicReward, StateEntropyReward, make_intrinsic
 from rune.reward_model import RewardEnsemble
+from rune.rundir import RunLock, RunLockedError
 from rune.runtime import retain_freed_memory
 from rune.sac import SAC
 from rune.store import Store, StoreError
@@ -67,6 +72,16 @@ class Progress:
     """Latest evaluation's success rate."""
     sessions_trained: int = 0
     """Feedback sessions whose labels the reward model has learned from."""
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that could not be written or read; the message says what to do."""
+
+
+def one_line(error: BaseException) -> str:
+    """An error's type and the first line of its message."""
+    lines = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
 
 
 class MetricsLog:
@@ -129,6 +144,7 @@ class RunLoop(Generic[AgentT]):
         self.run_dir = config.resolved_run_dir()
         self.device = torch.device(config.device)
         self.rng = np.random.default_rng(config.seed)
+        self.last_checkpoint = time.monotonic()
         limit = config.max_episode_steps
         self.env = MetaWorldEnv(config.task, config.seed, limit, config.goals)
         self.eval_env = MetaWorldEnv(config.task, config.seed + 10_000, limit, config.goals)
@@ -147,9 +163,27 @@ class RunLoop(Generic[AgentT]):
         """Inverse of `checkpoint_extras`."""
 
     def save_checkpoint(self) -> None:
-        """Write agent, ensemble, counters, RNG and buffer, each atomically."""
-        self.buffer.save(self.run_dir / BUFFER)
-        state = {
+        """Write agent, ensemble, counters, RNG and buffer, each atomically.
+
+        A failed write (a full disk) leaves no temporary file and the previous checkpoint in
+        place, so the run resumes from there once there is room.
+        """
+        self.last_checkpoint = time.monotonic()
+        try:
+            self.buffer.save(self.run_dir / BUFFER)
+            atomic_write(self.run_dir / CHECKPOINT, lambda tmp: torch.save(self._checkpoint_state(), tmp))
+        except OSError as error:
+            raise CheckpointError(
+                f"could not write the checkpoint in {self.run_dir} ({error.strerror or error}): "
+                "make room, then continue with --resume"
+            ) from error
+
+    def checkpoint_due(self) -> bool:
+        """Whether `checkpoint_minutes` have passed since the last checkpoint."""
+        return time.monotonic() - self.last_checkpoint >= 60 * self.config.checkpoint_minutes
+
+    def _checkpoint_state(self) -> dict[str, object]:
+        return {
             "progress": dataclasses.asdict(self.progress),
             "agent": self.agent.state_dict(),
             "ensemble": self.ensemble.state_dict(),
@@ -157,14 +191,25 @@ class RunLoop(Generic[AgentT]):
             "rng": self.rng.bit_generator.state,
             **self.checkpoint_extras(),
         }
-        tmp = self.run_dir / (CHECKPOINT + ".tmp")
-        torch.save(state, tmp)
-        tmp.replace(self.run_dir / CHECKPOINT)
 
     def load_checkpoint(self) -> None:
-        """Continue from the run directory's last checkpoint."""
-        state = torch.load(self.run_dir / CHECKPOINT, map_location=self.device, weights_only=False)
-        self.buffer.load(self.run_dir / BUFFER)
+        """Continue from the run directory's last checkpoint.
+
+        Loading runs no code from the file (`weights_only`): a checkpoint is tensors and plain data.
+        """
+        try:
+            state = torch.load(self.run_dir / CHECKPOINT, map_location=self.device, weights_only=True)
+            self.buffer.load(self.run_dir / BUFFER)
+        except FileNotFoundError as error:
+            raise CheckpointError(
+                f"{error.filename} is missing, so {self.run_dir} cannot resume: start the run again in a "
+                "new --run-dir"
+            ) from error
+        except (pickle.UnpicklingError, RuntimeError, ValueError, EOFError, KeyError) as error:
+            raise CheckpointError(
+                f"{self.run_dir} holds a checkpoint this version cannot read ({one_line(error)}): start the "
+                "run again in a new --run-dir"
+            ) from error
         self.progress = Progress(**state["progress"])
         self.agent.load_state_dict(state["agent"])
         self.ensemble.load_state_dict(state["ensemble"])
@@ -252,11 +297,11 @@ class Trainer(RunLoop[SAC]):
         )  # fmt: skip
         self.intrinsic = _intrinsic_for(config, obs_dim, act_dim, self.device, self.reference_states)
         self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
-        self.beta = ExponentialDecay(config.beta0, config.rho)
+        self.beta = ExponentialDecay(*config.bonus_weight())
         self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
         self.metrics = MetricsLog(store, run_id, self.run_dir / METRICS_CSV)
         self.progress = Progress(
-            next_session_step=config.seed_steps + config.unsup_steps, next_eval_step=config.eval_every
+            next_session_step=config.first_session_step(), next_eval_step=config.eval_every
         )
         self.coverage = None
         if config.epic_samples > 0:
@@ -299,7 +344,7 @@ class Trainer(RunLoop[SAC]):
             self.collect_and_update()
             if p.env_step >= p.next_eval_step:
                 self.evaluate()
-            if p.env_step % c.checkpoint_every == 0:
+            if p.env_step % c.checkpoint_every == 0 or self.checkpoint_due():
                 self.save_checkpoint()
             bar.update(1)
             bar.set_postfix(
@@ -425,9 +470,14 @@ def _open_run(config: TrainConfig, store: Store) -> str:
     """Create the run in its store, or check that a resumed one matches; return its id."""
     run_id = config.resolved_run_dir().name
     run = store.get_run(run_id)
+    checkpointed = (config.resolved_run_dir() / CHECKPOINT).exists()
     if config.resume:
-        if run is None or not (config.resolved_run_dir() / CHECKPOINT).exists():
+        if run is None or not checkpointed:
             raise StoreError(f"nothing to resume in {config.resolved_run_dir()}: start it without --resume")
+        store.set_run_status(run_id, "running")
+        return run_id
+    if run is not None and not checkpointed and store.last_session(run_id) is None:
+        # Killed before its first checkpoint: nothing was trained or asked, so it starts afresh.
         store.set_run_status(run_id, "running")
         return run_id
     if run is not None:
@@ -439,37 +489,24 @@ def _open_run(config: TrainConfig, store: Store) -> str:
     return run_id
 
 
-def _scripted_labeller(config: TrainConfig, store: Store, run_id: str) -> Labeller | None:
-    """A labeller that answers every pending query of the run with the configured teacher."""
-    if config.teacher == "human":
-        return None
-    from teachers import make_teacher, run_labeller
-
-    overrides = {
-        "beta": config.teacher_beta, "gamma": config.teacher_gamma, "eps": config.teacher_eps,
-        "skip": config.teacher_skip, "equal": config.teacher_equal,
-    }  # fmt: skip
-    teacher = make_teacher(
-        config.teacher,
-        rng=np.random.default_rng(config.seed + 4),
-        episode_length=config.max_episode_steps,
-        **{k: v for k, v in overrides.items() if v is not None},
-    )
-    return lambda: run_labeller(store, run_id, teacher, holder=f"teacher:{config.teacher}")
+LabellerFactory = Callable[[TrainConfig, Store, str], Labeller | None]
+"""`(config, store, run_id) -> labeller`: who answers a run's queries (None: people, through the
+store). The launcher passes the scripted teachers' (`teachers.labeller_for`); the library knows none."""
 
 
-def run_training(
-    config: TrainConfig, labeller_factory: Callable[..., Labeller | None] = _scripted_labeller
-) -> None:
+def run_training(config: TrainConfig, labeller_factory: LabellerFactory) -> None:
     """Run (or resume) `config` to completion; errors are recorded in the store and re-raised."""
     check_task(config.task)
     validate(config)
     run_dir = config.resolved_run_dir()
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ConfigError(f"--run-dir {run_dir} is a file, not a directory: name a directory")
     run_dir.mkdir(parents=True, exist_ok=True)
     if config.threads:
         torch.set_num_threads(config.threads)
     retain_freed_memory()
-    with Store.open(run_dir) as store:
+    # The lock comes first: a second trainer is refused before it touches the run's status.
+    with RunLock(run_dir), Store.open(run_dir) as store:
         run_id = _open_run(config, store)
         try:
             trainer = TRAINERS[config.algo](config, store, run_id, labeller_factory(config, store, run_id))
@@ -480,20 +517,32 @@ def run_training(
             trainer.run(progress_bar=config.progress)
             store.set_run_status(run_id, "finished")
         except BaseException as error:
-            store.set_error(run_id, f"{type(error).__name__}: {error}")
+            _record_error(store, run_id, error)
             raise
 
 
-def train_main(config: TrainConfig) -> int:
+def _record_error(store: Store, run_id: str, error: BaseException) -> None:
+    """Mark the run failed with `error`; a store that cannot be written (a full disk) keeps it running."""
+    with contextlib.suppress(StoreError, sqlite3.Error, OSError):  # the error still reaches the caller
+        store.set_error(run_id, one_line(error))
+
+
+def train_main(config: TrainConfig, labeller_factory: LabellerFactory) -> int:
     """`rune train`: a headless run with a scripted teacher; clear one-line errors on bad input."""
     if config.teacher == "human":
         print("rune train: --teacher human needs people: use `rune serve` for that", file=sys.stderr)
         return 2
     try:
-        run_training(config)
-    except (UnknownTaskError, ConfigError, StoreError) as error:
+        run_training(config, labeller_factory)
+    except (UnknownTaskError, ConfigError, StoreError, RunLockedError, CheckpointError) as error:
         print(f"rune train: {error}", file=sys.stderr)
         return 2
+    except (OSError, sqlite3.Error) as error:
+        print(
+            f"rune train: {one_line(error)}; the run resumes with --resume once this is fixed",
+            file=sys.stderr,
+        )
+        return 1
     except KeyboardInterrupt:
         print("rune train: interrupted; continue with --resume", file=sys.stderr)
         return 130

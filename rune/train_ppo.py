@@ -1,16 +1,16 @@
 """PrefPPO (B-Pref's on-policy preference learner) and PrefPPO + RUNE, one rollout at a time.
 
-Phases, in order: PPO on the k-NN state-entropy reward until the first feedback session (B-Pref's
-unsupervised pre-training; for PPO the `seed_steps` count as pre-training too, since a fresh
-Gaussian policy already acts at random and off-policy random steps would be of no use to it);
+Phases, in order: PPO on the k-NN state-entropy reward until the first feedback session, after
+`--ppo.unsup-steps` (B-Pref's `unsuper_step`; no separate seed steps, since a fresh Gaussian policy
+already acts at random and off-policy random steps would be of no use to it);
 then, every `session_interval` steps while the label budget lasts, a feedback session through the
 same `FeedbackLoop` and store as PEBBLE's; PPO on the learned reward throughout.
 
 Each rollout's reward is computed when the rollout is complete, from the reward model of that
-moment: r = ensemble mean + beta_t * ensemble std for `rune`, the mean alone for `pebble`. The
-paper's PrefPPO + RUNE uses a constant beta of 0.01; here beta_t = beta0 * (1 - rho)^t as for
-PEBBLE, so pass `--beta0 0.01 --rho 0` to match it. A rollout ends early at a feedback session,
-so sessions fall on the same steps as in `Trainer`.
+moment: r = ensemble mean + beta_t * ensemble std for `rune`, the mean alone for `pebble`, with
+beta_t = beta0 * (1 - rho)^t and PrefPPO's own defaults (`--ppo.beta0 0.01 --ppo.rho 0`: the
+paper's constant 0.01) and reward epochs (`--ppo.reward-epochs 50`, B-Pref's scripts). A rollout
+ends early at a feedback session, so sessions fall on the steps the schedule says.
 
 PPO keeps no replay buffer. A `ReplayBuffer` of the most recent `candidate_episodes` episodes holds
 the transitions that queries are drawn from and rendered, and that the state entropy is measured
@@ -75,11 +75,12 @@ class PPOTrainer(RunLoop[PPO]):
             generator=torch.Generator().manual_seed(config.seed + 2),
         )  # fmt: skip
         self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
-        self.beta = ExponentialDecay(config.beta0 if config.method == "rune" else 0.0, config.rho)
+        beta0, rho = config.bonus_weight()
+        self.beta = ExponentialDecay(beta0 if config.method == "rune" else 0.0, rho)
         self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
         self.metrics = MetricsLog(store, run_id, self.run_dir / METRICS_CSV)
         self.progress = Progress(
-            next_session_step=config.seed_steps + config.unsup_steps, next_eval_step=config.eval_every
+            next_session_step=config.first_session_step(), next_eval_step=config.eval_every
         )
         coverage_rng = np.random.default_rng(config.seed + 5)
         self.coverage = (
@@ -109,7 +110,7 @@ class PPOTrainer(RunLoop[PPO]):
             self.rollout_and_update()
             if p.env_step >= p.next_eval_step:
                 self.evaluate()
-            if p.env_step // c.checkpoint_every > before // c.checkpoint_every:
+            if p.env_step // c.checkpoint_every > before // c.checkpoint_every or self.checkpoint_due():
                 self.save_checkpoint()
             bar.update(p.env_step - before)
             bar.set_postfix(

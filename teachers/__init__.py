@@ -1,5 +1,6 @@
 """Simulated labellers that answer queries from the ground-truth reward (B-Pref's teacher models)."""
 
+from teachers.factory import check_teacher, labeller_for
 from teachers.scripted import (
     RECENT_EPISODES,
     RETURN_METRIC,
@@ -18,6 +19,8 @@ __all__ = [
     "TEACHERS",
     "Teacher",
     "TeacherModel",
+    "check_teacher",
+    "labeller_for",
     "make_teacher",
     "myopic_return",
     "run_labeller",

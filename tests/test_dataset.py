@@ -313,6 +313,38 @@ def test_import_refuses_a_record_that_contradicts_itself(
     _refused(capsys, lambda: import_main(tmp_path / "missing.npz", tmp_path / "fresh"), "no dataset at")
 
 
+def test_import_refuses_a_line_nested_too_deeply(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "deep.jsonl").write_text("[" * 100_000 + "]" * 100_000 + "\n")
+    _refused(capsys, lambda: import_main(tmp_path / "deep.jsonl", tmp_path / "fresh"), "nested too deeply")
+    assert not (tmp_path / "fresh").exists()
+
+
+def test_import_refuses_ids_sqlite_cannot_hold_and_leaves_no_store(
+    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    export_dataset(run_dir, tmp_path / "pairs.jsonl")
+    lines = (tmp_path / "pairs.jsonl").read_text().splitlines()
+    lines[0] = json.dumps({**json.loads(lines[0]), "session": 2**70})
+    (tmp_path / "huge.jsonl").write_text("\n".join(lines) + "\n")
+    _refused(capsys, lambda: import_main(tmp_path / "huge.jsonl", tmp_path / "fresh"), "fit in 64 bits")
+    assert not (tmp_path / "fresh").exists()
+
+
+def test_a_failed_import_into_a_new_directory_removes_the_store_it_made(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import rune.dataset
+
+    export_dataset(run_dir, tmp_path / "pairs.jsonl")
+
+    def fail(*args: object) -> None:
+        raise rune.dataset.StoreError("the disk is full: free some space")
+
+    monkeypatch.setattr(rune.dataset, "_write_pairs", fail)
+    _refused(capsys, lambda: import_main(tmp_path / "pairs.jsonl", tmp_path / "fresh"), "disk is full")
+    assert not (tmp_path / "fresh").exists()
+
+
 def test_an_npz_with_only_the_contract_keys_loads_and_imports(run_dir: Path, tmp_path: Path) -> None:
     export_dataset(run_dir, tmp_path / "full.npz")
     with np.load(tmp_path / "full.npz") as npz:

@@ -23,10 +23,11 @@ from rune.experiment import (
     summary_table,
 )
 from rune.store import Store
+from teachers import labeller_for
 
 TINY = TrainConfig(
     steps=400, seed_steps=64, unsup_steps=136, session_interval=100, session_size=5, segment_length=10,
-    max_episode_steps=50, eval_every=200, eval_episodes=1, checkpoint_every=200, ensemble_size=2,
+    max_episode_steps=50, eval_every=100, eval_episodes=1, checkpoint_every=200, ensemble_size=2,
     epic_samples=0, threads=1,
 )  # fmt: skip
 TINY = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, hidden=32, batch_size=64))
@@ -56,7 +57,7 @@ def test_two_cell_grid_runs_then_skips_finished_cells(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], ray_address: str | None
 ) -> None:
     config = _grid(tmp_path, ray_address=ray_address)
-    assert experiment_main(config) == 0
+    assert experiment_main(config, labeller_for) == 0
     first = capsys.readouterr().out
     assert "2 runs to train" in first
     for method in ("rune", "pebble"):
@@ -67,7 +68,7 @@ def test_two_cell_grid_runs_then_skips_finished_cells(
     assert "| reach-v3 | 15 | PEBBLE + RUNE |" in summary and "| reach-v3 | 15 | PEBBLE |" in summary
     assert "1/1 |" in summary and "![reach-v3-f15](curves/reach-v3-f15.png)" in summary
     assert (tmp_path / "curves" / "reach-v3-f15.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert experiment_main(config) == 0
+    assert experiment_main(config, labeller_for) == 0
     assert "0 runs to train, 2 already finished" in capsys.readouterr().out
 
 
@@ -79,10 +80,10 @@ def test_a_failing_cell_on_ray_is_reported_and_summarised_as_unfinished(
     with Store.open(run_dir) as store:
         store.create_run(run_dir.name, {})
     (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")  # so the cell resumes, and fails
-    assert experiment_main(_grid(tmp_path, methods=("pebble",), ray_address="local")) == 1
+    assert experiment_main(_grid(tmp_path, methods=("pebble",), ray_address="local"), labeller_for) == 1
     out, err = capsys.readouterr()
     assert "[1/1] reach-v3/pebble-f15-s0 failed: " in out
-    assert "| reach-v3 | 15 | PEBBLE | – | – | 0/1 |" in out
+    assert "| reach-v3 | 15 | PEBBLE | – | – | – | 0/1 |" in out
     assert "1 runs failed" in err
 
 
@@ -107,13 +108,37 @@ def test_cell_state_tells_finished_resumable_and_lost_runs_apart(tmp_path: Path)
         assert cell_state(run_dir) == "finished"
 
 
-def test_summary_is_mean_and_sample_std_of_final_success_over_finished_seeds(tmp_path: Path) -> None:
-    def result(seed: int, final: float, finished: bool = True) -> CellResult:
-        metrics = {"eval/success_rate": {100: 0.0, 200: final}, "eval/return": {200: 10.0 * seed}}
-        return CellResult(Cell("door-close-v3", "sac", "rune", 1000, seed), finished, metrics)
+def test_summary_follows_the_results_protocol_on_a_synthetic_metrics_file(tmp_path: Path) -> None:
+    # Evaluations every 100 steps; the last three of seed s are 0.2, 0.4 and x_s (x = 0.3, 0.9).
+    def metrics_csv(seed: int, last: float) -> Path:
+        rows = ["step,name,value"]
+        for step, success in [(100, 1.0), (200, 0.0), (300, 0.2), (400, 0.4), (500, last)]:
+            rows += [f"{step},eval/success_rate,{success}", f"{step},eval/return,{10 * success + seed}"]
+        # Training episodes end every 50 steps; only those after step 200 are in the span.
+        rows += [f"{step},train/success,{step % 100 == 0}" for step in range(50, 501, 50)]
+        path = tmp_path / f"s{seed}.csv"
+        path.write_text("\n".join(rows) + "\n")
+        return path
 
-    table = summary_table([result(0, 0.5), result(1, 1.0), result(2, 0.0, finished=False)])
-    assert "| door-close-v3 | 1000 | PEBBLE + RUNE | 0.75 ± 0.35 | 5 ± 7 | 2/3 |" in table
+    def result(seed: int, last: float, finished: bool = True) -> CellResult:
+        metrics = read_metrics(metrics_csv(seed, last))
+        return CellResult(Cell("door-close-v3", "sac", "rune", 500, seed), finished, metrics)
+
+    first, second = result(0, 0.3).final, result(1, 0.9).final
+    assert first is not None and second is not None
+    assert first.success == pytest.approx((0.2 + 0.4 + 0.3) / 3)
+    assert second.success == pytest.approx((0.2 + 0.4 + 0.9) / 3)
+    assert first.ret == pytest.approx(10 * 0.3)  # mean of 2, 4 and 3
+    assert first.train_success == pytest.approx(3 / 6)  # steps 250..500: 300, 400, 500 succeeded
+    assert result(2, 1.0, finished=False).final is None
+    short = CellResult(
+        Cell("door-close-v3", "sac", "rune", 500, 3), True, {"eval/success_rate": {1: 1.0, 2: 1.0}}
+    )
+    assert short.final is None  # fewer than three evaluations: no final result
+
+    table = summary_table([result(0, 0.3), result(1, 0.9), result(2, 0.0, finished=False)])
+    # success 0.30 and 0.50: mean 0.40, sample std 0.14; return 3 and 6: 4.5 ± 2.1
+    assert "| door-close-v3 | 500 | PEBBLE + RUNE | 0.40 ± 0.14 | 0.50 ± 0.00 | 4 ± 2 | 2/3 |" in table
     assert mean_std([2.0]) == (2.0, 0.0)
     csv = tmp_path / "metrics.csv"
     csv.write_text("step,name,value\n10,train/success,False\n20,eval/return,1.5\n20,eval/return,2.5\n")
@@ -132,7 +157,7 @@ def test_summary_is_mean_and_sample_std_of_final_success_over_finished_seeds(tmp
 def test_bad_grids_fail_before_training_with_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], options: dict[str, object], message: str
 ) -> None:
-    assert experiment_main(_grid(tmp_path, **options)) == 2
+    assert experiment_main(_grid(tmp_path, **options), labeller_for) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "reach-v3").exists()
 
@@ -142,7 +167,7 @@ def test_missing_ray_is_one_line(
 ) -> None:
     find_spec = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name: None if name == "ray" else find_spec(name))
-    assert experiment_main(_grid(tmp_path, ray_address="local")) == 2
+    assert experiment_main(_grid(tmp_path, ray_address="local"), labeller_for) == 2
     assert "pip install 'rune-hitl[ray]'" in capsys.readouterr().err
 
 

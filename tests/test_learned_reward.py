@@ -20,6 +20,7 @@ from rune.sac import SACConfig
 from rune.store import Store
 from rune.train import TRAINERS, Trainer, run_training
 from rune.train_ppo import PPOTrainer, Rollout
+from teachers import labeller_for
 
 TINY = TrainConfig(
     task="reach-v3", teacher="oracle", feedback=20, steps=900, seed_steps=200, unsup_steps=200,
@@ -58,7 +59,7 @@ def test_every_sac_batch_after_the_first_session_holds_the_current_reward(
         return trainer
 
     monkeypatch.setitem(TRAINERS, "sac", trainer_with_a_watched_buffer)
-    run_training(dataclasses.replace(TINY, run_dir=tmp_path / "sac"))
+    run_training(dataclasses.replace(TINY, run_dir=tmp_path / "sac"), labeller_for)
 
     assert len(seen) == TINY.steps - 400 + TINY.reset_updates
     assert {version for version, _, _ in seen} == {1, 2}
@@ -81,10 +82,10 @@ def test_every_ppo_rollout_is_rewarded_by_the_current_model(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     config = dataclasses.replace(
-        TINY, algo="ppo", steps=600, seed_steps=64, unsup_steps=136, session_interval=100, feedback=15,
+        TINY, algo="ppo", steps=600, session_interval=100, feedback=15,
         session_size=5, max_episode_steps=50,
         ppo=PPOConfig(hidden=32, n_hidden_layers=2, rollout_steps=100, minibatch_size=50, epochs=1,
-                      unsup_epochs=1),
+                      unsup_epochs=1, unsup_steps=200),
     )  # fmt: skip
     seen: list[tuple[int, np.ndarray, float]] = []
 
@@ -105,7 +106,7 @@ def test_every_ppo_rollout_is_rewarded_by_the_current_model(
         return trainer
 
     monkeypatch.setitem(TRAINERS, "ppo", trainer_with_watched_updates)
-    run_training(dataclasses.replace(config, run_dir=tmp_path / "ppo"))
+    run_training(dataclasses.replace(config, run_dir=tmp_path / "ppo"), labeller_for)
 
     assert {version for version, _, _ in seen} == {1, 2, 3}
     for version, versions, error in seen:
@@ -114,7 +115,7 @@ def test_every_ppo_rollout_is_rewarded_by_the_current_model(
 
 def test_a_resumed_run_keeps_which_model_labelled_each_transition(tmp_path: Path) -> None:
     run_dir = tmp_path / "resumed"
-    run_training(dataclasses.replace(TINY, run_dir=run_dir, steps=500))
+    run_training(dataclasses.replace(TINY, run_dir=run_dir, steps=500), labeller_for)
     with Store.open(run_dir) as store:
         run_id = store.runs()[0].id
     config = dataclasses.replace(TINY, run_dir=run_dir, steps=500, resume=True)

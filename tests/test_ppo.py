@@ -24,6 +24,7 @@ from rune.ppo import (
 )
 from rune.store import Store
 from rune.train import train_main
+from teachers import labeller_for
 
 CPU = torch.device("cpu")
 SMALL = PPOConfig(hidden=32, n_hidden_layers=2, minibatch_size=128, lr=3e-3, gamma=0.9, clip_decay=False)
@@ -157,7 +158,7 @@ def test_reset_critic_keeps_the_policy_and_checkpoints_round_trip() -> None:
 
 TINY_PPO = [
     "--algo", "ppo", "--method", "rune", "--task", "reach-v3", "--teacher", "oracle", "--feedback", "20",
-    "--seed-steps", "64", "--unsup-steps", "136", "--session-interval", "100", "--session-size", "5",
+    "--ppo.unsup-steps", "200", "--session-interval", "100", "--session-size", "5",
     "--segment-length", "10", "--max-episode-steps", "50", "--eval-every", "200", "--eval-episodes", "1",
     "--checkpoint-every", "200", "--ensemble-size", "2", "--sac.batch-size", "64", "--ppo.hidden", "32",
     "--ppo.n-hidden-layers", "2", "--ppo.rollout-steps", "100", "--ppo.minibatch-size", "50",
@@ -168,7 +169,7 @@ TINY_PPO = [
 
 
 def _train(run_dir: Path, *extra: str) -> subprocess.CompletedProcess[str]:
-    command = [sys.executable, "-m", "rune", "train", *TINY_PPO, "--run-dir", str(run_dir), *extra]
+    command = [sys.executable, "-m", "app", "train", *TINY_PPO, "--run-dir", str(run_dir), *extra]
     return subprocess.run(command, capture_output=True, text=True, timeout=300)
 
 
@@ -198,6 +199,6 @@ def test_prefppo_rejects_the_sac_only_baselines_before_creating_the_run(
     config = TrainConfig(
         algo="ppo", method="icm", task="reach-v3", steps=100, epic_samples=0, run_dir=tmp_path / "icm"
     )
-    assert train_main(config) == 2
+    assert train_main(config, labeller_for) == 2
     assert "--method icm needs --algo sac" in capsys.readouterr().err
     assert not (tmp_path / "icm").exists()

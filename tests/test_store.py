@@ -417,7 +417,7 @@ def _version_1_store(directory: Path) -> Path:
 
 
 def _run_cli(argv: list[str]) -> int:
-    from rune.cli import main
+    from app.cli import main
 
     with pytest.raises(SystemExit) as exit:
         main(argv)

@@ -23,7 +23,7 @@ TINY = [
 
 
 def _train(run_dir: Path, *extra: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    command = [sys.executable, "-m", "rune", "train", *TINY, "--run-dir", str(run_dir), *extra]
+    command = [sys.executable, "-m", "app", "train", *TINY, "--run-dir", str(run_dir), *extra]
     return subprocess.run(command, capture_output=True, text=True, check=check, timeout=600)
 
 
@@ -59,7 +59,7 @@ def test_task_reward_run_asks_for_no_labels_and_skips_pre_training(tmp_path: Pat
 
 def test_killed_run_resumes_without_losing_or_repeating_a_label(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
-    command = [sys.executable, "-m", "rune", "train", *TINY, "--run-dir", str(run_dir)]
+    command = [sys.executable, "-m", "app", "train", *TINY, "--run-dir", str(run_dir)]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and process.poll() is None:

@@ -6,7 +6,6 @@ import contextlib
 import dataclasses
 import itertools
 import logging
-import os
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -14,6 +13,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from rune.files import atomic_write
 from rune.render.captions import caption_scale, draw_caption
 from rune.render.frames import SegmentRenderer, wait_all
 from rune.types import Query, Segment
@@ -275,16 +275,8 @@ def query_clip(
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    """Write `data` to `path` through a temporary file in the same folder and `os.replace`."""
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as file:
-            file.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(temporary)
-        raise
+    """Write `data` to `path` atomically (`rune.files.atomic_write`)."""
+    atomic_write(path, lambda tmp: tmp.write_bytes(data))
 
 
 def _remembered(frames: Iterator[np.ndarray], seen: list[np.ndarray]) -> Iterator[np.ndarray]:

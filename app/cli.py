@@ -1,3 +1,9 @@
+"""The `rune` console script: the launcher that alone wires `rune`, `teachers` and `app` together.
+
+The library (`rune/`) knows neither the web app nor the scripted teachers; each command here
+hands the library what it needs of them (the labeller of a run, the app's server).
+"""
+
 from __future__ import annotations
 
 import dataclasses
@@ -7,8 +13,9 @@ from pathlib import Path
 import tyro
 
 from app.config import ServeConfig
-from rune.config import TrainConfig
-from rune.experiment import ExperimentConfig, experiment_main
+from rune.config import ConfigError, TrainConfig
+from rune.experiment import ExperimentConfig
+from rune.offline import FitRewardConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,36 +56,36 @@ class RenderArgs:
     """Frame height."""
 
 
-@dataclasses.dataclass(frozen=True)
-class FitRewardArgs:
-    """Fit a reward ensemble to an exported dataset (.npz or .jsonl) and save it."""
+def _teacher_error(command: str, config: TrainConfig) -> int | None:
+    """Exit status 2 with one line when `config` names no known teacher; None when it does."""
+    from teachers import check_teacher
 
-    path: tyro.conf.Positional[Path]
-    """A dataset written by `rune export`."""
-    out: Path = Path("reward.pt")
-    """Where to write the ensemble's weights (`torch.load`-able, see `load_reward`)."""
-    ensemble_size: int = 3
-    """Members of the ensemble."""
-    epochs: int = 200
-    """Most passes over the training pairs."""
-    accuracy_stop: float = 0.97
-    """Stop once the members' mean training accuracy reaches this."""
-    holdout: float = 0.1
-    """Fraction of pairs kept aside to measure accuracy on pairs the model never saw."""
-    seed: int = 0
-    """Seed of the split, the initial weights and the shuffling."""
+    try:
+        check_teacher(config)
+    except ConfigError as error:
+        print(f"rune {command}: {error}", file=sys.stderr)
+        return 2
+    return None
 
 
 def _train(config: TrainConfig) -> int:
     from rune.train import train_main
+    from teachers import labeller_for
 
-    return train_main(config)
+    return _teacher_error("train", config) or train_main(config, labeller_for)
+
+
+def _experiment(config: ExperimentConfig) -> int:
+    from rune.experiment import experiment_main
+    from teachers import labeller_for
+
+    return _teacher_error("experiment", config.base) or experiment_main(config, labeller_for)
 
 
 def _serve(config: ServeConfig) -> int:
     from app.server import serve_main
 
-    return serve_main(config)
+    return _teacher_error("serve", config.train) or serve_main(config)
 
 
 def _export(args: ExportArgs) -> int:
@@ -93,7 +100,7 @@ def _import(args: ImportArgs) -> int:
     return import_main(args.path, args.run_dir)
 
 
-def _fit_reward(args: FitRewardArgs) -> int:
+def _fit_reward(args: FitRewardConfig) -> int:
     from rune.offline import fit_reward_main
 
     return fit_reward_main(args)
@@ -115,16 +122,16 @@ def main(argv: list[str] | None = None) -> None:
         "export": ExportArgs,
         "import": ImportArgs,
         "render": RenderArgs,
-        "fit-reward": FitRewardArgs,
+        "fit-reward": FitRewardConfig,
     }
     args = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="rune")  # type: ignore[arg-type]
     handlers = {
         TrainConfig: _train,
-        ExperimentConfig: experiment_main,
+        ExperimentConfig: _experiment,
         ServeConfig: _serve,
         ExportArgs: _export,
         ImportArgs: _import,
         RenderArgs: _render,
-        FitRewardArgs: _fit_reward,
+        FitRewardConfig: _fit_reward,
     }
     sys.exit(handlers[type(args)](args))  # type: ignore[operator]

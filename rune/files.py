@@ -1,0 +1,40 @@
+"""Writing files atomically: a temporary file beside the target, renamed over it when complete.
+
+A reader (or a resumed run) therefore sees the old file or the new one, never a part of either,
+and a failed write (a full disk, a read-only directory) leaves no temporary file behind.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+
+def atomic_write(path: Path, write: Callable[[Path], object], suffix: str = ".tmp") -> None:
+    """Call `write(tmp)` for a temporary path beside `path`, then rename it to `path`.
+
+    Args:
+        path: The file to create or replace.
+        write: Writes the whole content to the path it is given.
+        suffix: Ends the temporary file's name (`.tmp.npz` for `np.savez`, which adds `.npz`).
+
+    Raises:
+        OSError: The write or the rename failed; torch's `RuntimeError` for a file it could not
+            write (it raises that, not `OSError`, for a missing directory or a full disk) is
+            turned into one, so callers catch one type.
+    """
+    # A unique name: two writers of one path (render threads) never share a temporary file.
+    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    os.close(handle)
+    tmp = Path(name)
+    try:
+        write(tmp)
+        tmp.replace(path)
+    except RuntimeError as error:
+        tmp.unlink(missing_ok=True)
+        raise OSError(f"could not write {path}: {str(error).strip().splitlines()[0]}") from error
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

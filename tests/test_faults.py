@@ -1,0 +1,185 @@
+"""`rune train` under faults: crafted checkpoints, two trainers, a full disk, bad paths and numbers.
+
+Each ends in one line that says what to do, no traceback, and nothing already stored is lost.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rune.rundir import RunLock, RunLockedError
+from rune.store import Store
+
+TINY = [
+    "--task", "reach-v3", "--teacher", "oracle", "--feedback", "20", "--steps", "700",
+    "--seed-steps", "200", "--unsup-steps", "200", "--session-interval", "200", "--session-size", "10",
+    "--segment-length", "10", "--max-episode-steps", "100", "--eval-every", "350", "--eval-episodes", "1",
+    "--checkpoint-every", "10000", "--sac.hidden", "32", "--sac.batch-size", "64", "--ensemble-size", "2",
+    "--no-progress", "--threads", "1", "--epic-samples", "0",
+]  # fmt: skip
+
+
+def _train(run_dir: Path, *extra: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    command = [sys.executable, "-m", "app", "train", *TINY, "--run-dir", str(run_dir), *extra]
+    return subprocess.run(command, capture_output=True, text=True, timeout=timeout)
+
+
+def _one_line_error(result: subprocess.CompletedProcess[str], *words: str) -> None:
+    assert result.returncode != 0, result.stdout
+    assert "Traceback" not in result.stderr, result.stderr
+    for word in words:
+        assert word in result.stderr, result.stderr
+
+
+def _status(run_dir: Path) -> str:
+    with Store.open(run_dir) as store:
+        run = store.runs()[0]
+        return run.status
+
+
+class _Exploit:
+    """Unpickles into a call of `os.system`: what a crafted checkpoint would run."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple[object, tuple[str]]:
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_a_crafted_checkpoint_is_refused_without_running_its_code(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    assert _train(run_dir).returncode == 0
+    marker = tmp_path / "pwned"
+    (run_dir / "checkpoint.pt").write_bytes(pickle.dumps({"progress": _Exploit(marker)}))
+    result = _train(run_dir, "--resume")
+    _one_line_error(result, "cannot read", "new --run-dir")
+    assert not marker.exists()
+
+
+def test_resume_with_the_buffer_missing_says_so(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    assert _train(run_dir, "--steps", "300").returncode == 0
+    (run_dir / "buffer.npz").unlink()
+    _one_line_error(_train(run_dir, "--resume"), "buffer.npz is missing")
+
+
+def test_a_second_trainer_on_one_run_is_refused_and_leaves_the_first_running(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    first = subprocess.Popen(
+        [sys.executable, "-m", "app", "train", *TINY, "--steps", "100000", "--run-dir", str(run_dir)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while not (run_dir / "checkpoint.pt").exists() and time.monotonic() < deadline:
+            assert first.poll() is None, first.stderr.read() if first.stderr else ""
+            time.sleep(0.2)
+        second = _train(run_dir, "--resume")
+        _one_line_error(second, f"being trained by process {first.pid}")
+        assert first.poll() is None and _status(run_dir) == "running"
+    finally:
+        first.kill()
+        first.wait()
+    # The kernel dropped the dead trainer's lock: the file is left, but free without any clean-up.
+    assert (run_dir / "trainer.lock").exists()
+    with RunLock(run_dir):
+        pass
+
+
+def test_run_lock_names_its_holder_and_frees_on_release(tmp_path: Path) -> None:
+    with RunLock(tmp_path), pytest.raises(RunLockedError, match=str(os.getpid())):
+        RunLock(tmp_path).acquire()
+    with RunLock(tmp_path):  # released: free again
+        pass
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_again_without_resume(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    with Store.open(run_dir) as store:  # what a kill between creating the run and checkpointing leaves
+        store.create_run(run_dir.name, {})
+        store.set_run_status(run_dir.name, "running")
+    assert not (run_dir / "checkpoint.pt").exists()
+    result = _train(run_dir, "--steps", "300")
+    assert result.returncode == 0, result.stderr
+    assert _status(run_dir) == "finished"
+
+
+def test_checkpoints_come_by_wall_time_too(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "app", "train", *TINY, "--steps", "100000", "--checkpoint-minutes", "0.02",
+         "--run-dir", str(run_dir)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while not (run_dir / "checkpoint.pt").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        first = (run_dir / "checkpoint.pt").stat().st_mtime_ns
+        while (run_dir / "checkpoint.pt").stat().st_mtime_ns == first and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert (run_dir / "checkpoint.pt").stat().st_mtime_ns != first  # every 1.2 s, not every 10k steps
+    finally:
+        process.kill()
+        process.wait()
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (["--beta0", "nan"], ["--beta0 must be a finite number"]),
+        (["--sac.actor-lr", "inf"], ["--sac.actor-lr must be a finite number"]),
+        (["--checkpoint-minutes", "0"], ["--checkpoint-minutes must be positive"]),
+    ],
+)
+def test_bad_numbers_get_one_line_and_create_nothing(
+    tmp_path: Path, args: list[str], words: list[str]
+) -> None:
+    _one_line_error(_train(tmp_path / "run", *args), *words)
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_run_dir_that_is_a_file_is_refused_and_left_alone(tmp_path: Path) -> None:
+    path = tmp_path / "notes.txt"
+    path.write_text("mine")
+    _one_line_error(_train(path), "is a file, not a directory")
+    assert path.read_text() == "mine"
+
+
+def test_a_run_dir_nobody_may_write_is_one_line(tmp_path: Path) -> None:
+    _one_line_error(_train(Path("/proc/rune-run")), "rune train:")
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("mount") is None, reason="mounting a tmpfs needs root")
+def test_a_full_disk_while_training_is_one_line_and_the_run_resumes(tmp_path: Path) -> None:
+    disk = tmp_path / "small"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(disk)]).returncode != 0:
+        pytest.skip("this machine cannot mount a tmpfs")
+    try:
+        run_dir = disk / "run"
+        # 3,000 steps of buffer (about 1.6 MB a copy, and a checkpoint writes a second) overflow 3 MB.
+        result = _train(run_dir, "--steps", "3000", "--checkpoint-every", "500")
+        _one_line_error(result, "could not write the checkpoint", "continue with --resume")
+        assert not (run_dir / "checkpoint.pt.tmp").exists()
+        assert not list(run_dir.glob("*.tmp*"))
+        with Store.open(run_dir) as store:
+            labels = store.count_labels(store.runs()[0].id)
+        moved = tmp_path / "moved"
+        shutil.copytree(run_dir, moved)
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)
+    resumed = _train(moved, "--steps", "3000", "--checkpoint-every", "500", "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    with Store.open(moved) as store:
+        run = store.runs()[0]
+        assert run.status == "finished" and store.count_labels(run.id) >= labels
