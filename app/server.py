@@ -55,6 +55,7 @@ from app.trainer_process import (
 )
 from rune.config import TrainConfig
 from rune.render import select_backend
+from rune.rundir import RunDir
 from rune.store import Store, StoreError, store_path
 
 log = logging.getLogger(__name__)
@@ -67,10 +68,6 @@ MAIN_WIDTH, SIDE_WIDTH = 780, 480
 
 TAB_HOLDER = "tab-"
 """How every tab's lease holder id starts (then its client id and a random part)."""
-
-CHECKPOINT = "checkpoint.pt"
-"""The trainer's checkpoint file in a run directory (`rune.train.CHECKPOINT`; not imported, as
-that would load torch into the server process)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -248,7 +245,7 @@ class App:
         run = self.active
         if self._trainer is not None and self._trainer.exitcode is None:
             raise FormError("the trainer is still running")
-        if not (run.run_dir / CHECKPOINT).exists():
+        if not RunDir(run.run_dir).checkpoint.exists():
             raise FormError(
                 "the trainer stopped before its first checkpoint, so nothing can be resumed: start a new run"
             )
@@ -411,6 +408,8 @@ def prepare(config: ServeConfig) -> ServeConfig:
             f"--run-dir {run_dir} is a file: pass a directory (the app keeps the run's store,"
             " checkpoints and clips in it)"
         )
+    if (busy := RunDir(run_dir).trainer_error()) is not None:
+        raise FormError(str(busy))  # another rune serve or rune train is training this run
     stored = None
     if store_path(run_dir).exists():
         # Only a resumed run is written to (and so upgraded, if its store is older); otherwise
@@ -420,7 +419,7 @@ def prepare(config: ServeConfig) -> ServeConfig:
     if train.resume:
         if stored is None:
             raise FormError(f"nothing to resume in {run_dir}: start it without --resume")
-        if not (run_dir / CHECKPOINT).exists():
+        if not RunDir(run_dir).checkpoint.exists():
             raise FormError(
                 f"{run_dir} holds a run that stopped before its first checkpoint, so it cannot be resumed:"
                 " remove the directory to start over, or pass another --run-dir"

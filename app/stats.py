@@ -10,17 +10,17 @@ import dataclasses
 import datetime
 import math
 from collections.abc import Callable, Iterable, Mapping
-from typing import Any
 
 import numpy as np
 
-from rune.config import TrainConfig
+from rune import metrics
+from rune.rundir import Schedule, config_from_record
 from rune.store import LabelledQuery, Metric, Store, StoreError
 
-SUCCESS_METRIC = "eval/success_rate"
-RETURN_METRIC = "eval/return"
-REWARD_ACCURACY_METRIC = "reward/accuracy"
-STEP_METRIC = "train/return"
+SUCCESS_METRIC = metrics.EVAL_SUCCESS
+RETURN_METRIC = metrics.EVAL_RETURN
+REWARD_ACCURACY_METRIC = metrics.REWARD_ACCURACY
+STEP_METRIC = metrics.TRAIN_RETURN
 """Logged at every episode's end: its step is the freshest env-step count the store holds."""
 
 RATE_WINDOW = 5
@@ -65,47 +65,6 @@ def oracle_agreement(
         decided_agreed[0] += 1
         decided_agreed[1] += item.label.choice == oracle
     return {name: Agreement(decided, agreed) for name, (decided, agreed) in counts.items()}
-
-
-@dataclasses.dataclass(frozen=True)
-class Schedule:
-    """When a run asks for labels, from its stored configuration."""
-
-    first_session: int
-    """Env step of the first feedback session (seed plus pre-training steps)."""
-    interval: int
-    """Env steps between sessions."""
-    steps: int
-    """Env steps of the whole run."""
-    budget: int
-    """Total label budget."""
-    session_size: int
-    """Queries asked per session."""
-
-    @classmethod
-    def from_config(cls, config: Mapping[str, Any]) -> Schedule:
-        """Read from a run's stored `TrainConfig` (as `dataclasses.asdict` wrote it); gaps take defaults."""
-
-        defaults = TrainConfig()
-
-        def get(name: str) -> int:
-            return int(config.get(name, getattr(defaults, name)))
-
-        return cls(
-            first_session=get("seed_steps") + get("unsup_steps"),
-            interval=get("session_interval"),
-            steps=get("steps"),
-            budget=get("feedback"),
-            session_size=get("session_size"),
-        )
-
-    def next_session_step(self, last_session: int | None) -> int:
-        """Env step of the session after `last_session` (None: before the first).
-
-        A session starts on the first step at or past its due step and the wait for labels
-        takes no steps, so session k starts at exactly `first_session + k * interval`.
-        """
-        return self.first_session + (0 if last_session is None else last_session + 1) * self.interval
 
 
 def _duration(seconds: float) -> str:
@@ -252,7 +211,7 @@ class SnapshotReader:
         run = self.store.get_run(self.run_id)
         if run is None:
             return RunSnapshot(self.run_id, exists=False)
-        schedule = Schedule.from_config(run.config)
+        schedule = Schedule.of(config_from_record(run.config))
         step_points = self.store.metrics(self.run_id, STEP_METRIC)
         success = Curve.of(self.store.metrics(self.run_id, SUCCESS_METRIC))
         env_step = max([0, *(int(s) for s in success.steps[-1:])] + [p.step for p in step_points[-1:]])

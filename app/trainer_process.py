@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from rune.config import TrainConfig
+from rune.rundir import RunDir
 
 
 class TrainerHandle(Protocol):
@@ -131,24 +132,5 @@ def describe_exit(code: int) -> str:
 
 
 def config_from_stored(stored: Mapping[str, Any], run_dir: Path) -> TrainConfig:
-    """Rebuild a run's `TrainConfig` from the copy its store keeps (JSON of `dataclasses.asdict`).
-
-    Resuming uses the configuration the run was started with, not whatever the command line says
-    now; fields this version does not know are ignored, missing ones take their defaults.
-    """
-    return dataclasses.replace(_rebuild(TrainConfig(), stored), run_dir=run_dir)
-
-
-def _rebuild(default: Any, stored: Mapping[str, Any]) -> Any:
-    """`default` (a dataclass instance) with the values of `stored`, nested dataclasses included."""
-    values = {}
-    for field in dataclasses.fields(default):
-        if field.name not in stored:
-            continue
-        current, value = getattr(default, field.name), stored[field.name]
-        if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
-            value = _rebuild(current, value)
-        elif isinstance(current, tuple) and isinstance(value, list):
-            value = tuple(value)  # JSON has no tuples
-        values[field.name] = value
-    return dataclasses.replace(default, **values)
+    """Rebuild a run's `TrainConfig` from the copy its store keeps (`RunDir.stored_config`)."""
+    return RunDir(run_dir).stored_config(stored)

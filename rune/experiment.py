@@ -30,19 +30,17 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
+from rune import metrics
 from rune.config import PPO_METHODS, ConfigError, Method, TrainConfig, validate
+from rune.rundir import METRICS_CSV, RunDir, RunState
 
 if TYPE_CHECKING:
     from rune.train import LabellerFactory
 
 Algo = Literal["sac", "ppo"]
-CellState = Literal["new", "finished", "resume", "restart"]
+CellState = RunState
 
-METRICS_CSV = "metrics.csv"
-"""A run directory's metrics file (`rune.train.METRICS_CSV`, named here to keep this import light)."""
-SUCCESS = "eval/success_rate"
-RETURN = "eval/return"
-TRAIN_SUCCESS = "train/success"
+SUCCESS, RETURN, TRAIN_SUCCESS = metrics.EVAL_SUCCESS, metrics.EVAL_RETURN, metrics.TRAIN_SUCCESS
 
 LABELS: dict[tuple[str, str], str] = {
     ("sac", "pebble"): "PEBBLE",
@@ -155,23 +153,9 @@ def cell_config(config: ExperimentConfig, cell: Cell, resume: bool) -> TrainConf
 
 
 def cell_state(run_dir: Path) -> CellState:
-    """Whether a cell is still to start, finished, resumable, or to start again from scratch.
-
-    A run that died before its first checkpoint has nothing to resume: it starts again.
-    """
-    from rune.store import Store, StoreError
-    from rune.train import CHECKPOINT
-
-    if not (run_dir / "store.sqlite").exists():
-        return "restart" if run_dir.exists() else "new"
-    try:
-        with Store.open(run_dir, create=False) as store:
-            run = store.get_run(run_dir.name)
-    except StoreError:  # an empty or unreadable store: the run never got going
-        return "restart"
-    if run is not None and run.status == "finished":
-        return "finished"
-    return "resume" if run is not None and (run_dir / CHECKPOINT).exists() else "restart"
+    """Whether a cell is still to start, finished, resumable, or to start again from scratch
+    (`RunDir.state`): a run that died before its first checkpoint has nothing to resume."""
+    return RunDir(run_dir).state()
 
 
 def train_cell(config: TrainConfig, labeller_factory: LabellerFactory) -> Outcome:

@@ -11,6 +11,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from rune import metrics
 from rune.buffer import ReplayBuffer
 from rune.config import TrainConfig
 from rune.reward_model import RewardEnsemble, RewardTrainStats, TrainingPairs
@@ -115,11 +116,11 @@ class FeedbackLoop:
 
 def reward_metrics(stats: RewardTrainStats) -> dict[str, float]:
     """Per-member and mean accuracy and loss of a reward training, for the metrics log."""
-    metrics = {
-        "reward/accuracy": float(np.nanmean(stats.accuracy)),
-        "reward/loss": float(np.mean(stats.loss)),
-        "reward/epochs": float(stats.epochs),
-        "reward/labels": float(stats.n_labels),
+    values = {
+        metrics.REWARD_ACCURACY: float(np.nanmean(stats.accuracy)),
+        metrics.REWARD_LOSS: float(np.mean(stats.loss)),
+        metrics.REWARD_EPOCHS: float(stats.epochs),
+        metrics.REWARD_LABELS: float(stats.n_labels),
     }
-    metrics.update({f"reward/accuracy_{i}": float(a) for i, a in enumerate(stats.accuracy)})
-    return metrics
+    values.update({metrics.reward_member_accuracy(i): float(a) for i, a in enumerate(stats.accuracy)})
+    return values

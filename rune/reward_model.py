@@ -21,19 +21,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rune.types import Segment
+from rune.types import Segment, check_array
 
 PREDICT_CHUNK = 4096
 """Steps per forward pass in `predict` and `preference_probs`. On 2 CPU cores 1024 to 4096 run
 within 2% of each other, 16384 is 13% and 65536 23% slower (bench/bench_relabel.py): the
 activations, members x chunk x hidden floats (12 MiB here), should stay in cache."""
-
-
-def _check(name: str, array: np.ndarray, ndim: int, like: np.ndarray | None = None) -> None:
-    ok = isinstance(array, np.ndarray) and array.ndim == ndim and array.dtype == np.float32
-    if not ok or (like is not None and array.shape[: like.ndim] != like.shape):
-        want = f"({', '.join(map(str, like.shape))}, ...)" if like is not None else f"{ndim}-d"
-        raise ValueError(f"{name} must be float32 {want}, got {getattr(array, 'shape', type(array))}")
 
 
 class LabelledPairs(Protocol):
@@ -67,11 +60,11 @@ class TrainingPairs:
     """P[segment 1 preferred], (N,) float32: 0 left, 1 right, 0.5 equal."""
 
     def __post_init__(self) -> None:
-        _check("label", self.label, 1)
-        _check("obs0", self.obs0, 3, like=self.label)
-        _check("act0", self.act0, 3, like=self.obs0[..., 0])
-        _check("obs1", self.obs1, 3, like=self.obs0)
-        _check("act1", self.act1, 3, like=self.act0)
+        check_array("label", self.label, 1, np.float32)
+        check_array("obs0", self.obs0, 3, np.float32, shape=self.label.shape)
+        check_array("act0", self.act0, 3, np.float32, shape=self.obs0.shape[:2])
+        check_array("obs1", self.obs1, 3, np.float32, shape=self.obs0.shape)
+        check_array("act1", self.act1, 3, np.float32, shape=self.act0.shape)
         if np.any((self.label < 0) | (self.label > 1)):
             raise ValueError("labels must lie in [0, 1]")
 

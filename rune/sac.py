@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
+from typing import Any, TypedDict
 
 import torch
 from torch import nn
@@ -139,6 +140,31 @@ class Actor(nn.Module):
             return torch.tanh(torch.addcmul(mean, log_std.exp(), noise))
 
 
+class SACState(TypedDict):
+    """What `SAC.state_dict` holds: tensors and plain data only, so it loads with `weights_only`."""
+
+    config: dict[str, Any]
+    """The `SACConfig` as a dict."""
+    actor: dict[str, torch.Tensor]
+    """Actor weights."""
+    critic: dict[str, torch.Tensor]
+    """Twin critic weights."""
+    critic_target: dict[str, torch.Tensor]
+    """Target critic weights."""
+    log_alpha: torch.Tensor
+    """Log temperature."""
+    actor_opt: dict[str, Any]
+    """Actor optimiser state."""
+    critic_opt: dict[str, Any]
+    """Critic optimiser state."""
+    alpha_opt: dict[str, Any]
+    """Temperature optimiser state."""
+    critic_updates: int
+    """Critic steps taken (target updates follow every `target_update_every`)."""
+    generator: torch.Tensor
+    """State of the sampling generator."""
+
+
 class SAC:
     """The agent: actor, twin critics with targets, learned temperature and their optimisers."""
 
@@ -240,33 +266,33 @@ class SAC:
         """One full gradient step: critic, then actor and temperature."""
         return self.update_critic(batch, beta), self.update_actor_and_alpha(batch)
 
-    def state_dict(self) -> dict[str, object]:
+    def state_dict(self) -> SACState:
         """Everything needed to continue training exactly, optimiser state and RNG included."""
-        return {
-            "config": dataclasses.asdict(self.config),
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "log_alpha": self.log_alpha.detach().clone(),
-            "actor_opt": self.actor_opt.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(),
-            "alpha_opt": self.alpha_opt.state_dict(),
-            "critic_updates": self.critic_updates,
-            "generator": self.generator.get_state(),
-        }
+        return SACState(
+            config=dataclasses.asdict(self.config),
+            actor=self.actor.state_dict(),
+            critic=self.critic.state_dict(),
+            critic_target=self.critic_target.state_dict(),
+            log_alpha=self.log_alpha.detach().clone(),
+            actor_opt=self.actor_opt.state_dict(),
+            critic_opt=self.critic_opt.state_dict(),
+            alpha_opt=self.alpha_opt.state_dict(),
+            critic_updates=self.critic_updates,
+            generator=self.generator.get_state(),
+        )
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
+    def load_state_dict(self, state: SACState) -> None:
         """Inverse of `state_dict`."""
-        self.actor.load_state_dict(state["actor"])  # type: ignore[arg-type]
-        self.critic.load_state_dict(state["critic"])  # type: ignore[arg-type]
-        self.critic_target.load_state_dict(state["critic_target"])  # type: ignore[arg-type]
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
         with torch.no_grad():
-            self.log_alpha.copy_(state["log_alpha"])  # type: ignore[arg-type]
-        self.actor_opt.load_state_dict(state["actor_opt"])  # type: ignore[arg-type]
-        self.critic_opt.load_state_dict(state["critic_opt"])  # type: ignore[arg-type]
-        self.alpha_opt.load_state_dict(state["alpha_opt"])  # type: ignore[arg-type]
-        self.critic_updates = int(state["critic_updates"])  # type: ignore[call-overload]
-        self.generator.set_state(state["generator"])  # type: ignore[arg-type]
+            self.log_alpha.copy_(state["log_alpha"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        self.critic_updates = int(state["critic_updates"])
+        self.generator.set_state(state["generator"])
 
     def save(self, path: Path) -> None:
         """Write a checkpoint atomically."""

@@ -14,13 +14,7 @@ from typing import Protocol
 
 import numpy as np
 
-
-def _check(name: str, array: np.ndarray, ndim: int, dtype: type, like: np.ndarray | None = None) -> None:
-    ok = isinstance(array, np.ndarray) and array.ndim == ndim and array.dtype == dtype
-    if not ok or (like is not None and array.shape != like.shape):
-        want = f"shape {like.shape}" if like is not None else f"{ndim}-d"
-        got = f"{getattr(array, 'dtype', type(array).__name__)} {getattr(array, 'shape', '')}"
-        raise ValueError(f"{name} must be {np.dtype(dtype).name}, {want}, got {got}")
+from rune.types import check_array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,12 +35,12 @@ class CandidatePairs:
     """Actions of the right segments, (n, H, act_dim) float32."""
 
     def __post_init__(self) -> None:
-        _check("starts0", self.starts0, 1, np.int64)
-        _check("starts1", self.starts1, 1, np.int64, like=self.starts0)
-        _check("obs0", self.obs0, 3, np.float32)
-        _check("obs1", self.obs1, 3, np.float32, like=self.obs0)
-        _check("act0", self.act0, 3, np.float32)
-        _check("act1", self.act1, 3, np.float32, like=self.act0)
+        check_array("starts0", self.starts0, 1, np.int64)
+        check_array("starts1", self.starts1, 1, np.int64, shape=self.starts0.shape)
+        check_array("obs0", self.obs0, 3, np.float32)
+        check_array("obs1", self.obs1, 3, np.float32, shape=self.obs0.shape)
+        check_array("act0", self.act0, 3, np.float32)
+        check_array("act1", self.act1, 3, np.float32, shape=self.act0.shape)
         if (
             not len(self.starts0) == len(self.obs0) == len(self.act0)
             or self.obs0.shape[1] != self.act0.shape[1]

@@ -10,20 +10,20 @@ directory.
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
-import json
 import pickle
 import sqlite3
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Generic, Literal, Protocol, TypeVar
+from typing import Any, Generic, Literal, Protocol, TypeVar
 
 import numpy as np
 import torch
 
+from rune import metrics
 from rune.buffer import BufferSpec, ReplayBuffer
 from rune.collect import Collector, EvalStats, Policy, evaluate
 from rune.config import ConfigError, TrainConfig, validate
@@ -32,8 +32,9 @@ from rune.epic import Coverage, coverage_from_random_policy, epic_distance_to_tr
 from rune.feedback import FeedbackLoop, reward_metrics
 from rune.files import atomic_write
 from rune.intrinsic import ExponentialDecay, IntrinsicReward, StateEntropyReward, make_intrinsic
+from rune.metrics import MetricsLog
 from rune.reward_model import RewardEnsemble
-from rune.rundir import RunLock, RunLockedError
+from rune.rundir import RunDir, RunLockedError, config_record
 from rune.runtime import retain_freed_memory
 from rune.sac import SAC
 from rune.store import Store, StoreError
@@ -46,10 +47,6 @@ Phase = Literal[
 
 Labeller = Callable[[], object]
 """Answers whatever queries are pending when called (a scripted teacher in headless runs)."""
-
-CHECKPOINT = "checkpoint.pt"
-BUFFER = "buffer.npz"
-METRICS_CSV = "metrics.csv"
 
 
 @dataclasses.dataclass
@@ -84,30 +81,17 @@ def one_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
 
 
-class MetricsLog:
-    """Scalars into the store (for the app) and into `metrics.csv` (for everyone else)."""
-
-    def __init__(self, store: Store, run_id: str, path: Path) -> None:
-        self.store, self.run_id, self.path = store, run_id, path
-        if not path.exists():
-            path.write_text("step,name,value\n")
-
-    def log(self, step: int, values: dict[str, float]) -> None:
-        """Record `values` at environment step `step`."""
-        self.store.add_metrics(self.run_id, step, values)
-        with self.path.open("a", newline="") as f:
-            csv.writer(f).writerows([step, name, value] for name, value in values.items())
-
-
 class Agent(Policy, Protocol):
     """What the shared loop needs of an agent: acting, and its state for checkpoints."""
 
-    def state_dict(self) -> dict[str, object]: ...
+    def state_dict(self) -> Any: ...  # each agent's own typed record (`SACState`, PPO's dict)
 
-    def load_state_dict(self, state: dict[str, object]) -> None: ...
+    def load_state_dict(self, state: Any) -> None: ...
 
 
 AgentT = TypeVar("AgentT", bound=Agent)
+POSTFIX_EVERY = 100
+"""Env steps between updates of the progress bar's phase, success and label count."""
 PAUSE_POLL_SECONDS = 0.5
 """How often a paused run checks whether it may continue."""
 
@@ -142,6 +126,7 @@ class RunLoop(Generic[AgentT]):
         """The attributes every loop starts from: the run, its seeded generator and its environments."""
         self.config, self.store, self.run_id = config, store, run_id
         self.run_dir = config.resolved_run_dir()
+        self.files = RunDir(self.run_dir)
         self.device = torch.device(config.device)
         self.rng = np.random.default_rng(config.seed)
         self.last_checkpoint = time.monotonic()
@@ -170,12 +155,13 @@ class RunLoop(Generic[AgentT]):
         """
         self.last_checkpoint = time.monotonic()
         try:
-            self.buffer.save(self.run_dir / BUFFER)
-            atomic_write(self.run_dir / CHECKPOINT, lambda tmp: torch.save(self._checkpoint_state(), tmp))
+            self.buffer.save(self.files.buffer)
+            atomic_write(self.files.checkpoint, lambda tmp: torch.save(self._checkpoint_state(), tmp))
         except OSError as error:
+            then = "continue with --resume" if self.files.checkpoint.exists() else "start it again"
             raise CheckpointError(
                 f"could not write the checkpoint in {self.run_dir} ({error.strerror or error}): "
-                "make room, then continue with --resume"
+                f"make room, then {then}"
             ) from error
 
     def checkpoint_due(self) -> bool:
@@ -198,14 +184,22 @@ class RunLoop(Generic[AgentT]):
         Loading runs no code from the file (`weights_only`): a checkpoint is tensors and plain data.
         """
         try:
-            state = torch.load(self.run_dir / CHECKPOINT, map_location=self.device, weights_only=True)
-            self.buffer.load(self.run_dir / BUFFER)
+            with warnings.catch_warnings():  # torch warns of pickle protocols it may not read
+                warnings.simplefilter("ignore", UserWarning)
+                state = torch.load(self.files.checkpoint, map_location=self.device, weights_only=True)
+            self.buffer.load(self.files.buffer)
         except FileNotFoundError as error:
             raise CheckpointError(
                 f"{error.filename} is missing, so {self.run_dir} cannot resume: start the run again in a "
                 "new --run-dir"
             ) from error
-        except (pickle.UnpicklingError, RuntimeError, ValueError, EOFError, KeyError) as error:
+        except pickle.UnpicklingError as error:
+            raise CheckpointError(
+                f"{self.files.checkpoint} cannot be read: it holds objects other than tensors and plain "
+                "data, so rune did not write it; nothing of it was run. Start the run again in a new "
+                "--run-dir"
+            ) from error
+        except (RuntimeError, ValueError, EOFError, KeyError) as error:
             raise CheckpointError(
                 f"{self.run_dir} holds a checkpoint this version cannot read ({one_line(error)}): start the "
                 "run again in a new --run-dir"
@@ -259,13 +253,13 @@ class RunLoop(Generic[AgentT]):
         p = self.progress
         p.last_success, p.next_eval_step = stats.success_rate, p.env_step + self.config.eval_every
         values = {
-            "eval/success_rate": stats.success_rate,
-            "eval/return": stats.mean_return,
-            "labels": float(self.feedback.labels_used()),
-            "beta": self.beta(p.env_step),
+            metrics.EVAL_SUCCESS: stats.success_rate,
+            metrics.EVAL_RETURN: stats.mean_return,
+            metrics.LABELS: float(self.feedback.labels_used()),
+            metrics.BETA: self.beta(p.env_step),
         }
         if self.coverage is not None and p.sessions_trained > 0:
-            values["reward/epic"] = epic_distance_to_true(
+            values[metrics.REWARD_EPIC] = epic_distance_to_true(
                 lambda o, a: self.ensemble.predict(o, a)[0], self.coverage
             )
         self.metrics.log(p.env_step, values)
@@ -299,7 +293,7 @@ class Trainer(RunLoop[SAC]):
         self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
         self.beta = ExponentialDecay(*config.bonus_weight())
         self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
-        self.metrics = MetricsLog(store, run_id, self.run_dir / METRICS_CSV)
+        self.metrics = MetricsLog(store, run_id, self.files.metrics)
         self.progress = Progress(
             next_session_step=config.first_session_step(), next_eval_step=config.eval_every
         )
@@ -347,10 +341,11 @@ class Trainer(RunLoop[SAC]):
             if p.env_step % c.checkpoint_every == 0 or self.checkpoint_due():
                 self.save_checkpoint()
             bar.update(1)
-            bar.set_postfix(
-                phase=self.phase, success=f"{p.last_success:.2f}",
-                labels=f"{self.feedback.labels_used()}/{c.feedback}", refresh=False,
-            )  # fmt: skip
+            if progress_bar and p.env_step % POSTFIX_EVERY == 0:  # counting labels is a query
+                bar.set_postfix(
+                    phase=self.phase, success=f"{p.last_success:.2f}",
+                    labels=f"{self.feedback.labels_used()}/{c.feedback}", refresh=False,
+                )  # fmt: skip
         bar.close()
         if p.next_eval_step != p.env_step + self.config.eval_every:  # not just evaluated
             self.evaluate()
@@ -368,7 +363,8 @@ class Trainer(RunLoop[SAC]):
         p.episode = self.collector.episode
         if finished is not None:
             self.metrics.log(
-                p.env_step, {"train/return": finished.true_return, "train/success": float(finished.success)}
+                p.env_step,
+                metrics.episode_metrics(finished.true_return, finished.success),
             )
         if random_phase:
             self.set_phase("collecting")
@@ -468,9 +464,10 @@ def _intrinsic_for(
 
 def _open_run(config: TrainConfig, store: Store) -> str:
     """Create the run in its store, or check that a resumed one matches; return its id."""
-    run_id = config.resolved_run_dir().name
+    files = RunDir(config.resolved_run_dir())
+    run_id = files.run_id
     run = store.get_run(run_id)
-    checkpointed = (config.resolved_run_dir() / CHECKPOINT).exists()
+    checkpointed = files.checkpoint.exists()
     if config.resume:
         if run is None or not checkpointed:
             raise StoreError(f"nothing to resume in {config.resolved_run_dir()}: start it without --resume")
@@ -484,7 +481,7 @@ def _open_run(config: TrainConfig, store: Store) -> str:
         raise StoreError(
             f"{config.resolved_run_dir()} already holds run {run_id!r}: pass --resume, or another --run-dir"
         )
-    store.create_run(run_id, json.loads(json.dumps(dataclasses.asdict(config), default=str)))
+    store.create_run(run_id, config_record(config))
     store.set_run_status(run_id, "running")
     return run_id
 
@@ -506,7 +503,7 @@ def run_training(config: TrainConfig, labeller_factory: LabellerFactory) -> None
         torch.set_num_threads(config.threads)
     retain_freed_memory()
     # The lock comes first: a second trainer is refused before it touches the run's status.
-    with RunLock(run_dir), Store.open(run_dir) as store:
+    with RunDir(run_dir).lock(), Store.open(run_dir) as store:
         run_id = _open_run(config, store)
         try:
             trainer = TRAINERS[config.algo](config, store, run_id, labeller_factory(config, store, run_id))

@@ -24,16 +24,18 @@ import dataclasses
 import numpy as np
 import torch
 
+from rune import metrics
 from rune.buffer import BufferSpec, ReplayBuffer
 from rune.collect import Collector
 from rune.config import PPO_METHODS, ConfigError, TrainConfig
 from rune.epic import coverage_from_random_policy
 from rune.feedback import FeedbackLoop
 from rune.intrinsic import ExponentialDecay, StateEntropyReward
+from rune.metrics import MetricsLog
 from rune.ppo import PPO, PPOStats, linear_clip_range
 from rune.reward_model import RewardEnsemble
 from rune.store import Store
-from rune.train import METRICS_CSV, Labeller, MetricsLog, Phase, Progress, RunLoop
+from rune.train import Labeller, Phase, Progress, RunLoop
 
 """How often a paused run checks whether it may go on."""
 
@@ -56,7 +58,7 @@ class Rollout:
 
 def ppo_metrics(stats: PPOStats) -> dict[str, float]:
     """An update's stats for the metrics log."""
-    return {f"ppo/{k}": float(v) for k, v in dataclasses.asdict(stats).items()}
+    return {metrics.ppo_metric(k): float(v) for k, v in dataclasses.asdict(stats).items()}
 
 
 class PPOTrainer(RunLoop[PPO]):
@@ -78,7 +80,7 @@ class PPOTrainer(RunLoop[PPO]):
         beta0, rho = config.bonus_weight()
         self.beta = ExponentialDecay(beta0 if config.method == "rune" else 0.0, rho)
         self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
-        self.metrics = MetricsLog(store, run_id, self.run_dir / METRICS_CSV)
+        self.metrics = MetricsLog(store, run_id, self.files.metrics)
         self.progress = Progress(
             next_session_step=config.first_session_step(), next_eval_step=config.eval_every
         )
@@ -154,7 +156,10 @@ class PPOTrainer(RunLoop[PPO]):
             p.env_step += 1
             p.episode = collector.episode
             if finished is not None:
-                episode = {"train/return": finished.true_return, "train/success": float(finished.success)}
+                episode = {
+                    metrics.TRAIN_RETURN: finished.true_return,
+                    metrics.TRAIN_SUCCESS: float(finished.success),
+                }
                 self.metrics.log(p.env_step, episode)
         # The buffer's capacity is at least a rollout, so the last n slots are this rollout's.
         slots = (self.buffer.cursor - n + np.arange(n)) % self.buffer.spec.capacity
@@ -191,7 +196,9 @@ class PPOTrainer(RunLoop[PPO]):
         clip = linear_clip_range(c.ppo.clip_range, self.progress.env_step, c.steps, c.ppo.clip_decay)
         stats = self.agent.update(batch, c.ppo.epochs if epochs is None else epochs, clip)
         self.agent.observe(batch.obs)
-        self.metrics.log(self.progress.env_step, {**ppo_metrics(stats), "ppo/reward": float(reward.mean())})
+        self.metrics.log(
+            self.progress.env_step, {**ppo_metrics(stats), metrics.ppo_metric("reward"): float(reward.mean())}
+        )
 
     def learned_from_session(self, first: bool) -> None:
         """Nothing to relabel (every rollout is rewarded afresh); after pre-training, a fresh critic."""

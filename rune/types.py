@@ -19,10 +19,24 @@ CHOICE_TO_LABEL: dict[Choice, float | None] = {"left": 0.0, "right": 1.0, "equal
 """A choice as the probability that segment 1 is preferred; `skip` has none."""
 
 
-def _check(name: str, array: np.ndarray, ndim: int, dtype: type) -> None:
-    if not isinstance(array, np.ndarray) or array.ndim != ndim or array.dtype != dtype:
-        got = f"{type(array).__name__} {getattr(array, 'shape', '')} {getattr(array, 'dtype', '')}"
-        raise ValueError(f"{name} must be a {ndim}-d {np.dtype(dtype).name} array, got {got}")
+def check_array(
+    name: str, array: object, ndim: int, dtype: type, shape: tuple[int, ...] | None = None
+) -> None:
+    """Raise `ValueError` unless `array` is an `ndim`-d numpy array of `dtype` whose shape starts with
+    `shape` (all of it when `shape` has `ndim` entries); the message names the field and what it got.
+
+    Every frozen record that carries arrays checks them with this in `__post_init__`.
+    """
+    if (
+        isinstance(array, np.ndarray)
+        and array.ndim == ndim
+        and array.dtype == dtype
+        and (shape is None or array.shape[: len(shape)] == shape)
+    ):
+        return
+    leading = f" of shape ({', '.join(map(str, shape))}, ...)" if shape else ""
+    got = f"{type(array).__name__} {getattr(array, 'shape', '')} {getattr(array, 'dtype', '')}"
+    raise ValueError(f"{name} must be a {ndim}-d {np.dtype(dtype).name}{leading} array, got {got}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,10 +58,10 @@ class TaskState:
     """The goal position the observation reports, (3,) float64."""
 
     def __post_init__(self) -> None:
-        _check("body_pos", self.body_pos, 2, np.float64)
-        _check("body_quat", self.body_quat, 2, np.float64)
-        _check("site_pos", self.site_pos, 2, np.float64)
-        _check("target_pos", self.target_pos, 1, np.float64)
+        check_array("body_pos", self.body_pos, 2, np.float64)
+        check_array("body_quat", self.body_quat, 2, np.float64)
+        check_array("site_pos", self.site_pos, 2, np.float64)
+        check_array("target_pos", self.target_pos, 1, np.float64)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The state as named arrays, for storage in an `.npz` blob."""
@@ -93,10 +107,10 @@ class Segment:
     """Index within the episode of the segment's first step."""
 
     def __post_init__(self) -> None:
-        _check("obs", self.obs, 2, np.float32)
-        _check("act", self.act, 2, np.float32)
-        _check("true_reward", self.true_reward, 1, np.float32)
-        _check("physics", self.physics, 2, np.float64)
+        check_array("obs", self.obs, 2, np.float32)
+        check_array("act", self.act, 2, np.float32)
+        check_array("true_reward", self.true_reward, 1, np.float32)
+        check_array("physics", self.physics, 2, np.float64)
         lengths = {len(self.obs), len(self.act), len(self.true_reward), len(self.physics)}
         if len(lengths) != 1:
             raise ValueError(f"segment arrays disagree on length: {sorted(lengths)}")

@@ -24,13 +24,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from rune import metrics
 from rune.store import DEFAULT_LEASE_SECONDS, Store
 from rune.types import Choice
 
 RECENT_EPISODES = 10
 """Training episodes whose mean true return sets the skip and equal margin (B-Pref's 10)."""
 
-RETURN_METRIC = "train/return"
+RETURN_METRIC = metrics.TRAIN_RETURN
 """The store metric holding each finished training episode's true return (logged by the trainer)."""
 
 _FLIP: dict[Choice, Choice] = {"left": "right", "right": "left"}

@@ -26,7 +26,6 @@ from app.runs import FormError, fresh_run_dir, instruction, new_run_config
 from app.server import App, prepare, serve_main
 from app.stats import (
     Agreement,
-    Schedule,
     SnapshotReader,
     next_pairs_text,
     oracle_agreement,
@@ -35,6 +34,7 @@ from app.stats import (
 from app.trainer_process import SpawnedTrainer, config_from_stored, describe_exit
 from rune.config import TrainConfig
 from rune.envs import MetaWorldEnv
+from rune.rundir import Schedule
 from rune.store import LabelledQuery, Metric, NewQuery, Store, StoreError
 from rune.types import Label, Query, Segment
 

@@ -57,11 +57,12 @@ class _Exploit:
 
 def test_a_crafted_checkpoint_is_refused_without_running_its_code(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
-    assert _train(run_dir).returncode == 0
+    assert _train(run_dir, "--steps", "300").returncode == 0
     marker = tmp_path / "pwned"
     (run_dir / "checkpoint.pt").write_bytes(pickle.dumps({"progress": _Exploit(marker)}))
-    result = _train(run_dir, "--resume")
-    _one_line_error(result, "cannot read", "new --run-dir")
+    result = _train(run_dir, "--steps", "300", "--resume")
+    _one_line_error(result, "cannot be read", "nothing of it was run", "new --run-dir")
+    assert len(result.stderr.strip().splitlines()) == 1
     assert not marker.exists()
 
 
@@ -85,6 +86,11 @@ def test_a_second_trainer_on_one_run_is_refused_and_leaves_the_first_running(tmp
             time.sleep(0.2)
         second = _train(run_dir, "--resume")
         _one_line_error(second, f"being trained by process {first.pid}")
+        serve = subprocess.run(
+            [sys.executable, "-m", "app", "serve", "--port", "0", "--resume", "--run-dir", str(run_dir)],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        _one_line_error(serve, f"being trained by process {first.pid}")
         assert first.poll() is None and _status(run_dir) == "running"
     finally:
         first.kill()
@@ -163,22 +169,26 @@ def test_a_run_dir_nobody_may_write_is_one_line(tmp_path: Path) -> None:
 def test_a_full_disk_while_training_is_one_line_and_the_run_resumes(tmp_path: Path) -> None:
     disk = tmp_path / "small"
     disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(disk)]).returncode != 0:
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(disk)]).returncode != 0:
         pytest.skip("this machine cannot mount a tmpfs")
     try:
         run_dir = disk / "run"
-        # 3,000 steps of buffer (about 1.6 MB a copy, and a checkpoint writes a second) overflow 3 MB.
+        # A checkpoint is about 3.5 MB (mostly the reward models and their Adam state), and
+        # replacing one needs room for both: the first fits in 8 MB, a later one does not.
         result = _train(run_dir, "--steps", "3000", "--checkpoint-every", "500")
-        _one_line_error(result, "could not write the checkpoint", "continue with --resume")
-        assert not (run_dir / "checkpoint.pt.tmp").exists()
+        _one_line_error(result, "could not write the checkpoint")
         assert not list(run_dir.glob("*.tmp*"))
+        checkpointed = (run_dir / "checkpoint.pt").exists()
+        assert ("continue with --resume" if checkpointed else "start it again") in result.stderr
         with Store.open(run_dir) as store:
             labels = store.count_labels(store.runs()[0].id)
-        moved = tmp_path / "moved"
+        moved = tmp_path / "roomy" / "run"  # the run's id is its directory's name
         shutil.copytree(run_dir, moved)
     finally:
         subprocess.run(["umount", str(disk)], check=False)
-    resumed = _train(moved, "--steps", "3000", "--checkpoint-every", "500", "--resume")
+    resumed = _train(
+        moved, "--steps", "3000", "--checkpoint-every", "500", *(["--resume"] if checkpointed else [])
+    )
     assert resumed.returncode == 0, resumed.stderr
     with Store.open(moved) as store:
         run = store.runs()[0]
