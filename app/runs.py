@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import get_args
 
@@ -75,7 +76,7 @@ def new_run_config(
     task = task.strip()
     if method not in METHODS:
         raise FormError(f"unknown method {method!r}: pick one of {', '.join(METHODS)}")
-    if feedback != int(feedback) or feedback < 1:
+    if not math.isfinite(feedback) or feedback != int(feedback) or feedback < 1:
         raise FormError(f"the label budget must be a whole number of at least 1, got {feedback:g}")
     config = dataclasses.replace(
         base, task=task, method=method, feedback=int(feedback), beta0=float(beta0), rho=float(rho),  # type: ignore[arg-type]

@@ -26,7 +26,10 @@ def atomic_write(path: Path, write: Callable[[Path], object], suffix: str = ".tm
             turned into one, so callers catch one type.
     """
     # A unique name: two writers of one path (render threads) never share a temporary file.
-    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    try:
+        handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    except OSError as error:
+        raise _naming(error, path) from error
     os.close(handle)
     tmp = Path(name)
     try:
@@ -35,6 +38,14 @@ def atomic_write(path: Path, write: Callable[[Path], object], suffix: str = ".tm
     except RuntimeError as error:
         tmp.unlink(missing_ok=True)
         raise OSError(f"could not write {path}: {str(error).strip().splitlines()[0]}") from error
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        raise _naming(error, path) from error
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _naming(error: OSError, path: Path) -> OSError:
+    """`error` about `path` itself, not the temporary file beside it that the user never named."""
+    return OSError(error.errno, error.strerror or str(error), str(path))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import math
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -249,6 +250,12 @@ def test_new_run_form_refuses_bad_input_with_a_clear_message(tmp_path: Path) -> 
         new_run_config(base, TASK, "rune", 10.5, 0.05, 1e-5)
     with pytest.raises(FormError, match="--rho"):
         new_run_config(base, TASK, "rune", 500, 0.05, 1.5)
+    for budget in (math.nan, math.inf):  # int() of these would raise inside the form's callback
+        with pytest.raises(FormError, match="whole number"):
+            new_run_config(base, TASK, "rune", budget, 0.05, 1e-5)
+    for beta0 in (math.nan, math.inf):
+        with pytest.raises(FormError, match="--beta0 must be a finite number"):
+            new_run_config(base, TASK, "rune", 500, beta0, 1e-5)
     config = new_run_config(base, " door-open-v3 ", "pebble", 200, 0.1, 1e-4)
     assert (config.task, config.method, config.feedback, config.teacher) == (
         "door-open-v3",

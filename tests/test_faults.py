@@ -193,3 +193,18 @@ def test_a_full_disk_while_training_is_one_line_and_the_run_resumes(tmp_path: Pa
     with Store.open(moved) as store:
         run = store.runs()[0]
         assert run.status == "finished" and store.count_labels(run.id) >= labels
+
+
+def test_fit_reward_to_an_unwritable_path_is_one_line(tmp_path: Path) -> None:
+    from rune.dataset import export_dataset
+
+    run_dir = tmp_path / "run"
+    assert _train(run_dir, "--steps", "450").returncode == 0  # the first session is at step 400
+    export_dataset(run_dir, tmp_path / "pairs.npz")
+    result = subprocess.run(
+        [sys.executable, "-m", "app", "fit-reward", str(tmp_path / "pairs.npz"), "--epochs", "2",
+         "--out", "/proc/rune-reward.pt"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    _one_line_error(result, "rune fit-reward: error:", "/proc/rune-reward.pt")
+    assert len(result.stderr.strip().splitlines()) == 1
