@@ -27,7 +27,7 @@ import math
 import sqlite3
 import threading
 import time
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -113,7 +113,8 @@ def _as_store_errors(file: Path) -> Iterator[None]:
 
 def _connect(file: Path, busy_timeout: float) -> sqlite3.Connection:
     conn = sqlite3.connect(file, timeout=busy_timeout, check_same_thread=False)
-    try:
+
+    def prepare() -> None:
         conn.execute("PRAGMA foreign_keys=ON")
         # Upgrading first reads the header and the schema version, so a file that is not a
         # store, or is a newer one, is refused before anything is written to it.
@@ -123,14 +124,8 @@ def _connect(file: Path, busy_timeout: float) -> sqlite3.Connection:
         # In WAL mode NORMAL loses no committed transaction when a process dies (the WAL is in
         # the OS cache); only a power cut may lose the last few. FULL would fsync every commit.
         conn.execute("PRAGMA synchronous=NORMAL")
-    except sqlite3.Error as error:
-        conn.close()
-        raise _store_error(file, error) from None
-    except BaseException:
-        conn.close()
-        raise
-    conn.row_factory = sqlite3.Row
-    return conn
+
+    return _prepared(conn, file, prepare)
 
 
 def _connect_readonly(file: Path, busy_timeout: float) -> sqlite3.Connection:
@@ -139,8 +134,15 @@ def _connect_readonly(file: Path, busy_timeout: float) -> sqlite3.Connection:
     uri = f"{file.resolve().as_uri()}?mode=ro"
     with _as_store_errors(file):
         conn = sqlite3.connect(uri, uri=True, timeout=busy_timeout, check_same_thread=False)
+    return _prepared(
+        conn, file, lambda: schema.check_current(Database(conn, execute_plugins=False), str(file))
+    )
+
+
+def _prepared(conn: sqlite3.Connection, file: Path, prepare: Callable[[], object]) -> sqlite3.Connection:
+    """`conn` once `prepare()` has run on it; closed, with a StoreError about `file`, if that fails."""
     try:
-        schema.check_current(Database(conn, execute_plugins=False), str(file))
+        prepare()
     except sqlite3.Error as error:
         conn.close()
         raise _store_error(file, error) from None
