@@ -45,6 +45,14 @@ def _wait_for(condition: object, seconds: float) -> bool:
     return False
 
 
+def _free(run_dir: Path) -> bool:
+    try:
+        with RunLock(run_dir):
+            return True
+    except RunLockedError:
+        return False
+
+
 def _serve_until_training(run_dir: Path) -> tuple[subprocess.Popen[str], int]:
     """Start `rune serve` in its own session; return it and its trainer child once that holds the lock."""
     server = subprocess.Popen(
@@ -80,8 +88,9 @@ def test_the_trainer_child_ends_with_its_server(tmp_path: Path, how: signal.Sign
         if how == signal.SIGTERM:
             assert server.returncode == 0
             assert server.stderr is not None and "Traceback" not in server.stderr.read()
-        with RunLock(run_dir):  # nobody trains the run any more
-            pass
+        # Nobody trains the run any more: the lock frees once the last of the trainer's threads has
+        # exited, a moment after its main thread shows as a zombie.
+        assert _wait_for(lambda: _free(run_dir), 30)
     finally:
         for pid in (server.pid, trainer):
             if _alive(pid):
