@@ -141,6 +141,12 @@ class TrainConfig:
         return self.run_dir or Path("runs") / f"{self.task}-{self.method}-s{self.seed}"
 
 
+def one_line(error: BaseException) -> str:
+    """An error's type and the first line of its message (Ray's errors carry a remote traceback)."""
+    lines = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
+
+
 class ConfigError(ValueError):
     """A run configuration that cannot work; the message names the option and a fix."""
 

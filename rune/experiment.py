@@ -31,14 +31,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from rune import metrics
-from rune.config import PPO_METHODS, ConfigError, Method, TrainConfig, validate
+from rune.config import PPO_METHODS, ConfigError, Method, TrainConfig, one_line, validate
 from rune.rundir import METRICS_CSV, RunDir, RunState
 
 if TYPE_CHECKING:
     from rune.train import LabellerFactory
 
 Algo = Literal["sac", "ppo"]
-CellState = RunState
 
 SUCCESS, RETURN, TRAIN_SUCCESS = metrics.EVAL_SUCCESS, metrics.EVAL_RETURN, metrics.TRAIN_SUCCESS
 
@@ -124,12 +123,6 @@ class Outcome:
     """Wall time spent on it."""
 
 
-def one_line(error: BaseException) -> str:
-    """The error's type and the first line of its message (Ray's carry the remote traceback)."""
-    lines = str(error).strip().splitlines()
-    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
-
-
 def grid(config: ExperimentConfig) -> list[Cell]:
     """Every cell of the grid, PrefPPO's unsupported methods left out."""
     return [
@@ -152,7 +145,7 @@ def cell_config(config: ExperimentConfig, cell: Cell, resume: bool) -> TrainConf
     )  # fmt: skip
 
 
-def cell_state(run_dir: Path) -> CellState:
+def cell_state(run_dir: Path) -> RunState:
     """Whether a cell is still to start, finished, resumable, or to start again from scratch
     (`RunDir.state`): a run that died before its first checkpoint has nothing to resume."""
     return RunDir(run_dir).state()

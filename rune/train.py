@@ -26,7 +26,7 @@ import torch
 from rune import metrics
 from rune.buffer import BufferSpec, ReplayBuffer
 from rune.collect import Collector, EvalStats, Policy, evaluate
-from rune.config import ConfigError, TrainConfig, validate
+from rune.config import ConfigError, TrainConfig, one_line, validate
 from rune.envs import MetaWorldEnv, UnknownTaskError, check_task
 from rune.epic import Coverage, coverage_from_random_policy, epic_distance_to_true
 from rune.feedback import FeedbackLoop, reward_metrics
@@ -73,12 +73,6 @@ class Progress:
 
 class CheckpointError(RuntimeError):
     """A checkpoint that could not be written or read; the message says what to do."""
-
-
-def one_line(error: BaseException) -> str:
-    """An error's type and the first line of its message."""
-    lines = str(error).strip().splitlines()
-    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
 
 
 class Agent(Policy, Protocol):
