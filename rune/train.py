@@ -69,6 +69,11 @@ class Progress:
     """Latest evaluation's success rate."""
     sessions_trained: int = 0
     """Feedback sessions whose labels the reward model has learned from."""
+    seconds: float = 0.0
+    """Wall seconds the run has spent in this and earlier processes, up to the last evaluation or
+    checkpoint."""
+    eval_seconds: float = 0.0
+    """Of those, the seconds spent in evaluations."""
 
 
 class CheckpointError(RuntimeError):
@@ -123,7 +128,7 @@ class RunLoop(Generic[AgentT]):
         self.files = RunDir(self.run_dir)
         self.device = torch.device(config.device)
         self.rng = np.random.default_rng(config.seed)
-        self.last_checkpoint = time.monotonic()
+        self.last_checkpoint = self.clock = time.monotonic()
         limit = config.max_episode_steps
         self.env = MetaWorldEnv(config.task, config.seed, limit, config.goals)
         self.eval_env = MetaWorldEnv(config.task, config.seed + 10_000, limit, config.goals)
@@ -148,6 +153,7 @@ class RunLoop(Generic[AgentT]):
         place, so the run resumes from there once there is room.
         """
         self.last_checkpoint = time.monotonic()
+        self.tick()
         try:
             self.buffer.save(self.files.buffer)
             atomic_write(self.files.checkpoint, lambda tmp: torch.save(self._checkpoint_state(), tmp))
@@ -157,6 +163,13 @@ class RunLoop(Generic[AgentT]):
                 f"could not write the checkpoint in {self.run_dir} ({error.strerror or error}): "
                 f"make room, then {then}"
             ) from error
+
+    def tick(self) -> float:
+        """Add the wall time since the last tick to `progress.seconds`; return that time."""
+        now = time.monotonic()
+        elapsed, self.clock = now - self.clock, now
+        self.progress.seconds += elapsed
+        return elapsed
 
     def checkpoint_due(self) -> bool:
         """Whether `checkpoint_minutes` have passed since the last checkpoint."""
@@ -242,15 +255,19 @@ class RunLoop(Generic[AgentT]):
         raise NotImplementedError
 
     def evaluate(self) -> None:
-        """Deterministic episodes; success rate and true return into the metrics."""
+        """Deterministic episodes; success rate, true return and the wall time so far into the metrics."""
+        self.tick()
         stats: EvalStats = evaluate(self.agent, self.eval_env, self.config.eval_episodes)
         p = self.progress
+        p.eval_seconds += self.tick()
         p.last_success, p.next_eval_step = stats.success_rate, p.env_step + self.config.eval_every
         values = {
             metrics.EVAL_SUCCESS: stats.success_rate,
             metrics.EVAL_RETURN: stats.mean_return,
             metrics.LABELS: float(self.feedback.labels_used()),
             metrics.BETA: self.beta(p.env_step),
+            metrics.SECONDS: p.seconds,
+            metrics.EVAL_SECONDS: p.eval_seconds,
         }
         if self.coverage is not None and p.sessions_trained > 0:
             values[metrics.REWARD_EPIC] = epic_distance_to_true(
