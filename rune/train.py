@@ -9,6 +9,7 @@ directory.
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import dataclasses
 import pickle
@@ -17,7 +18,6 @@ import sys
 import time
 import warnings
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any, Generic, Literal, Protocol, TypeVar
 
 import numpy as np
@@ -91,38 +91,29 @@ class Agent(Policy, Protocol):
 AgentT = TypeVar("AgentT", bound=Agent)
 POSTFIX_EVERY = 100
 """Env steps between updates of the progress bar's phase, success and label count."""
+PAUSE_CHECK_EVERY = 50
+"""Env steps between checks of whether the app paused the run (PPO checks once per rollout)."""
 PAUSE_POLL_SECONDS = 0.5
 """How often a paused run checks whether it may continue."""
 
 
-class RunLoop(Generic[AgentT]):
-    """What every algorithm's loop shares: phases, checkpoints, feedback sessions, evaluation.
+def _crossed(before: int, after: int, every: int) -> bool:
+    """Whether a multiple of `every` lies in (before, after]."""
+    return after // every > before // every
 
-    A subclass's `__init__` calls `open_run`, builds the other attributes below and supplies
-    `learned_from_session` (what the agent does once the reward model has learnt from a session).
+
+class RunLoop(abc.ABC, Generic[AgentT]):
+    """One run's loop, shared by every algorithm, in Stable-Baselines3's manner.
+
+    `__init__` builds what every algorithm shares (environments, buffer, reward ensemble,
+    exploration bonus, feedback loop, metrics) and `run` runs the phases: pauses, feedback
+    sessions, evaluations and checkpoints fall between calls of `advance`. A subclass supplies
+    what differs: its agent and buffer size, `advance` (one environment step and gradient step
+    for SAC, one rollout and its epochs for PPO) and `learned_from_session` (what the agent does
+    once the reward model has learnt from a session).
     """
 
-    config: TrainConfig
-    store: Store
-    run_id: str
-    run_dir: Path
-    device: torch.device
-    rng: np.random.Generator
-    env: MetaWorldEnv
-    eval_env: MetaWorldEnv
-    buffer: ReplayBuffer
-    agent: AgentT
-    ensemble: RewardEnsemble
-    state_entropy: StateEntropyReward
-    beta: ExponentialDecay
-    feedback: FeedbackLoop
-    metrics: MetricsLog
-    progress: Progress
-    coverage: Coverage | None
-    phase: Phase | None
-
-    def open_run(self, config: TrainConfig, store: Store, run_id: str) -> None:
-        """The attributes every loop starts from: the run, its seeded generator and its environments."""
+    def __init__(self, config: TrainConfig, store: Store, run_id: str, labeller: Labeller | None) -> None:
         self.config, self.store, self.run_id = config, store, run_id
         self.run_dir = config.resolved_run_dir()
         self.files = RunDir(self.run_dir)
@@ -132,19 +123,116 @@ class RunLoop(Generic[AgentT]):
         limit = config.max_episode_steps
         self.env = MetaWorldEnv(config.task, config.seed, limit, config.goals)
         self.eval_env = MetaWorldEnv(config.task, config.seed + 10_000, limit, config.goals)
+        obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
+        self.buffer = ReplayBuffer(BufferSpec(self.buffer_capacity(), obs_dim, act_dim, self.env.physics_dim))
+        self.agent = self.make_agent(obs_dim, act_dim)
+        self.ensemble = RewardEnsemble(
+            obs_dim, act_dim, n_members=config.ensemble_size, device=self.device,
+            generator=torch.Generator().manual_seed(config.seed + 2),
+        )  # fmt: skip
+        self.intrinsic = _intrinsic_for(config, obs_dim, act_dim, self.device, self.reference_states)
+        self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
+        self.beta = ExponentialDecay(*config.bonus_weight())
+        self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
+        self.metrics = MetricsLog(store, run_id, self.files.metrics)
+        self.progress = Progress(
+            next_session_step=config.first_session_step(), next_eval_step=config.eval_every
+        )
+        self.coverage: Coverage | None = None
+        if config.epic_samples > 0:
+            epic_rng = np.random.default_rng(config.seed + 5)
+            self.coverage = coverage_from_random_policy(self.eval_env, config.epic_samples, epic_rng)
+        self.phase: Phase | None = None
+        self._collector: Collector | None = None  # `run` starts it: starting resets the environment
+        self.asks_labels = config.method != "task-reward"
+        self.next_pause_check = 0
+
+    # What each algorithm supplies.
+
+    @abc.abstractmethod
+    def buffer_capacity(self) -> int:
+        """Transitions the buffer holds."""
+
+    @abc.abstractmethod
+    def make_agent(self, obs_dim: int, act_dim: int) -> AgentT:
+        """The algorithm's agent, seeded from the run's seed."""
+
+    @abc.abstractmethod
+    def advance(self) -> None:
+        """Take the next environment steps (through `env_step`) and learn from them."""
+
+    @abc.abstractmethod
+    def learned_from_session(self, first: bool) -> None:
+        """What the agent does after a reward update (`first`: the one that ends pre-training)."""
+
+    # The loop.
+
+    def run(self, progress_bar: bool) -> None:
+        """Train until the step budget is spent, then evaluate once more and checkpoint."""
+        from tqdm import tqdm
+
+        p, c = self.progress, self.config
+        self._collector = Collector(self.env, self.buffer, p.episode)
+        bar = tqdm(
+            total=c.steps, initial=p.env_step, disable=not progress_bar, unit="step", dynamic_ncols=True
+        )
+        if p.awaiting is not None:
+            self.finish_session(p.awaiting)
+        while p.env_step < c.steps:
+            if p.env_step >= self.next_pause_check:
+                self.hold_while_paused()
+                self.next_pause_check = p.env_step + PAUSE_CHECK_EVERY
+            if self.session_due():
+                self.feedback_session()
+            before = p.env_step
+            self.advance()
+            if p.env_step >= p.next_eval_step:
+                self.evaluate()
+            if _crossed(before, p.env_step, c.checkpoint_every) or self.checkpoint_due():
+                self.save_checkpoint()
+            bar.update(p.env_step - before)
+            if progress_bar and _crossed(before, p.env_step, POSTFIX_EVERY):  # counting labels is a query
+                bar.set_postfix(
+                    phase=self.phase, success=f"{p.last_success:.2f}",
+                    labels=f"{self.feedback.labels_used()}/{c.feedback}", refresh=False,
+                )  # fmt: skip
+        bar.close()
+        if p.next_eval_step != p.env_step + c.eval_every:  # not evaluated at this very step
+            self.evaluate()
+        self.save_checkpoint()
+        self.set_phase("done")
+
+    @property
+    def collector(self) -> Collector:
+        """The collector of the training environment, started by `run`."""
+        if self._collector is None:
+            raise RuntimeError("the loop has not started: call run()")
+        return self._collector
+
+    def session_due(self) -> bool:
+        """Whether a feedback session should start now."""
+        p = self.progress
+        return self.asks_labels and p.env_step >= p.next_session_step and self.feedback.budget_left() > 0
+
+    def env_step(self, action: np.ndarray) -> None:
+        """One environment step into the buffer; a finished episode's true return into the metrics."""
+        p = self.progress
+        finished = self.collector.step(action)
+        p.env_step += 1
+        p.episode = self.collector.episode
+        if finished is not None:
+            self.metrics.log(p.env_step, metrics.episode_metrics(finished.true_return, finished.success))
+
+    def reference_states(self) -> torch.Tensor:
+        """A uniform sample of the buffer's states, (STATENT_REFERENCE, obs_dim), for `statent`."""
+        slots = self.rng.integers(0, self.buffer.size, size=STATENT_REFERENCE)
+        return torch.from_numpy(self.buffer.obs[slots]).to(self.device)
 
     def set_phase(self, phase: Phase) -> None:
         """Record a phase change (the app shows it)."""
         if phase != self.phase:
             self.phase = phase
             self.store.add_event(self.run_id, "phase", phase)
-
-    def checkpoint_extras(self) -> dict[str, object]:
-        """Algorithm-specific state to checkpoint beside the shared state."""
-        return {}
-
-    def load_checkpoint_extras(self, state: dict[str, object]) -> None:
-        """Inverse of `checkpoint_extras`."""
 
     def save_checkpoint(self) -> None:
         """Write agent, ensemble, counters, RNG and buffer, each atomically.
@@ -181,8 +269,8 @@ class RunLoop(Generic[AgentT]):
             "agent": self.agent.state_dict(),
             "ensemble": self.ensemble.state_dict(),
             "state_entropy": self.state_entropy.state_dict(),
+            "intrinsic": self.intrinsic.state_dict(),
             "rng": self.rng.bit_generator.state,
-            **self.checkpoint_extras(),
         }
 
     def load_checkpoint(self) -> None:
@@ -216,7 +304,8 @@ class RunLoop(Generic[AgentT]):
         self.ensemble.load_state_dict(state["ensemble"])
         self.state_entropy.load_state_dict(state["state_entropy"])
         self.rng.bit_generator.state = state["rng"]
-        self.load_checkpoint_extras(state)
+        if "intrinsic" in state:  # PrefPPO's checkpoints before 0.2 kept none: its bonuses keep no state
+            self.intrinsic.load_state_dict(state["intrinsic"])
         # Queries asked after the checkpoint are in the store: wait for them, never ask again.
         last = self.store.last_session(self.run_id)
         if last is not None and last >= self.progress.session:
@@ -249,10 +338,6 @@ class RunLoop(Generic[AgentT]):
         self.learned_from_session(first)
         self.metrics.log(self.progress.env_step, reward_metrics(stats))
         self.save_checkpoint()
-
-    def learned_from_session(self, first: bool) -> None:
-        """What the agent does after a reward update (`first`: the one that ends pre-training)."""
-        raise NotImplementedError
 
     def evaluate(self) -> None:
         """Deterministic episodes; success rate, true return and the wall time so far into the metrics."""
@@ -288,95 +373,20 @@ class RunLoop(Generic[AgentT]):
 
 
 class Trainer(RunLoop[SAC]):
-    """Runs one PEBBLE/RUNE run to its step budget; one method per phase of Algorithm 1."""
+    """PEBBLE/RUNE: SAC with one gradient step per environment step, one method per phase of Algorithm 1."""
 
-    def __init__(self, config: TrainConfig, store: Store, run_id: str, labeller: Labeller | None) -> None:
-        self.open_run(config, store, run_id)
-        obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
-        spec = BufferSpec(config.steps, obs_dim, act_dim, self.env.physics_dim)
-        self.buffer = ReplayBuffer(spec)
-        self.agent = SAC(obs_dim, act_dim, config.sac, self.device, seed=config.seed)
-        self.ensemble = RewardEnsemble(
-            obs_dim, act_dim, n_members=config.ensemble_size, device=self.device,
-            generator=torch.Generator().manual_seed(config.seed + 2),
-        )  # fmt: skip
-        self.intrinsic = _intrinsic_for(config, obs_dim, act_dim, self.device, self.reference_states)
-        self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
-        self.beta = ExponentialDecay(*config.bonus_weight())
-        self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
-        self.metrics = MetricsLog(store, run_id, self.files.metrics)
-        self.progress = Progress(
-            next_session_step=config.first_session_step(), next_eval_step=config.eval_every
-        )
-        self.coverage = None
-        if config.epic_samples > 0:
-            epic_rng = np.random.default_rng(config.seed + 5)
-            self.coverage = coverage_from_random_policy(self.eval_env, config.epic_samples, epic_rng)
-        self.phase: Phase | None = None
-        self.collector: Collector | None = None
-        self.asks_labels = config.method != "task-reward"
+    def buffer_capacity(self) -> int:
+        """Every transition of the run: PEBBLE relabels them all after each session."""
+        return self.config.steps
 
-    def reference_states(self) -> torch.Tensor:
-        """A uniform sample of the buffer's states, (STATENT_REFERENCE, obs_dim), for `statent`."""
-        slots = self.rng.integers(0, self.buffer.size, size=STATENT_REFERENCE)
-        return torch.from_numpy(self.buffer.obs[slots]).to(self.device)
+    def make_agent(self, obs_dim: int, act_dim: int) -> SAC:
+        """SAC of `--sac`."""
+        return SAC(obs_dim, act_dim, self.config.sac, self.device, seed=self.config.seed)
 
-    def checkpoint_extras(self) -> dict[str, object]:
-        """The intrinsic reward's own state (a dynamics model, for the baselines)."""
-        return {"intrinsic": self.intrinsic.state_dict()}
-
-    def load_checkpoint_extras(self, state: dict[str, object]) -> None:
-        """Inverse of `checkpoint_extras`."""
-        self.intrinsic.load_state_dict(state["intrinsic"])  # type: ignore[arg-type]
-
-    # Phases.
-
-    def run(self, progress_bar: bool) -> None:
-        """Train until the step budget is spent."""
-        from tqdm import tqdm
-
-        p, c = self.progress, self.config
-        self.collector = Collector(self.env, self.buffer, p.episode)
-        bar = tqdm(
-            total=c.steps, initial=p.env_step, disable=not progress_bar, unit="step", dynamic_ncols=True
-        )
-        if p.awaiting is not None:
-            self.finish_session(p.awaiting)
-        while p.env_step < c.steps:
-            self.wait_while_paused()
-            if self.asks_labels and p.env_step >= p.next_session_step and self.feedback.budget_left() > 0:
-                self.feedback_session()
-            self.collect_and_update()
-            if p.env_step >= p.next_eval_step:
-                self.evaluate()
-            if p.env_step % c.checkpoint_every == 0 or self.checkpoint_due():
-                self.save_checkpoint()
-            bar.update(1)
-            if progress_bar and p.env_step % POSTFIX_EVERY == 0:  # counting labels is a query
-                bar.set_postfix(
-                    phase=self.phase, success=f"{p.last_success:.2f}",
-                    labels=f"{self.feedback.labels_used()}/{c.feedback}", refresh=False,
-                )  # fmt: skip
-        bar.close()
-        if p.next_eval_step != p.env_step + self.config.eval_every:  # not just evaluated
-            self.evaluate()
-        self.save_checkpoint()
-        self.set_phase("done")
-
-    def collect_and_update(self) -> None:
+    def advance(self) -> None:
         """One environment step, then one gradient step of the phase's kind."""
-        p, c = self.progress, self.config
-        assert self.collector is not None
-        random_phase = p.env_step < c.seed_steps
-        action = self.collector.act(None if random_phase else self.agent, self.rng)
-        finished = self.collector.step(action)
-        p.env_step += 1
-        p.episode = self.collector.episode
-        if finished is not None:
-            self.metrics.log(
-                p.env_step,
-                metrics.episode_metrics(finished.true_return, finished.success),
-            )
+        random_phase = self.progress.env_step < self.config.seed_steps
+        self.env_step(self.collector.act(None if random_phase else self.agent, self.rng))
         if random_phase:
             self.set_phase("collecting")
         elif not self.asks_labels:
@@ -423,11 +433,6 @@ class Trainer(RunLoop[SAC]):
             self.set_phase("learning")
             for _ in range(self.config.reset_updates):
                 self.policy_step()
-
-    def wait_while_paused(self) -> None:
-        """Check for a pause now and then, not every step."""
-        if self.progress.env_step % 50 == 0:
-            self.hold_while_paused()
 
 
 class RunTrainer(Protocol):

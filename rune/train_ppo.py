@@ -25,19 +25,10 @@ import numpy as np
 import torch
 
 from rune import metrics
-from rune.buffer import BufferSpec, ReplayBuffer
-from rune.collect import Collector
 from rune.config import PPO_METHODS, ConfigError, TrainConfig
-from rune.epic import coverage_from_random_policy
-from rune.feedback import FeedbackLoop
-from rune.intrinsic import ExponentialDecay, StateEntropyReward
-from rune.metrics import MetricsLog
 from rune.ppo import PPO, PPOStats, linear_clip_range
-from rune.reward_model import RewardEnsemble
 from rune.store import Store
-from rune.train import Labeller, Phase, Progress, RunLoop
-
-"""How often a paused run checks whether it may go on."""
+from rune.train import Labeller, RunLoop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,72 +53,29 @@ def ppo_metrics(stats: PPOStats) -> dict[str, float]:
 
 
 class PPOTrainer(RunLoop[PPO]):
-    """Runs one PrefPPO run to its step budget; the constructor and public methods are `Trainer`'s."""
+    """PrefPPO and PrefPPO + RUNE: one rollout and PPO's epochs on it per `advance`."""
 
     def __init__(self, config: TrainConfig, store: Store, run_id: str, labeller: Labeller | None) -> None:
         if config.method not in PPO_METHODS:  # `validate` says so first; this guards direct use
             raise ConfigError(f"PrefPPO runs --method {' or '.join(PPO_METHODS)}, not {config.method}")
-        self.open_run(config, store, run_id)
-        obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
-        capacity = max(config.candidate_episodes * config.max_episode_steps, config.ppo.rollout_steps)
-        self.buffer = ReplayBuffer(BufferSpec(capacity, obs_dim, act_dim, self.env.physics_dim))
-        self.agent = PPO(obs_dim, act_dim, config.ppo, self.device, seed=config.seed)
-        self.ensemble = RewardEnsemble(
-            obs_dim, act_dim, n_members=config.ensemble_size, device=self.device,
-            generator=torch.Generator().manual_seed(config.seed + 2),
-        )  # fmt: skip
-        self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
-        beta0, rho = config.bonus_weight()
-        self.beta = ExponentialDecay(beta0 if config.method == "rune" else 0.0, rho)
-        self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
-        self.metrics = MetricsLog(store, run_id, self.files.metrics)
-        self.progress = Progress(
-            next_session_step=config.first_session_step(), next_eval_step=config.eval_every
-        )
-        coverage_rng = np.random.default_rng(config.seed + 5)
-        self.coverage = (
-            coverage_from_random_policy(self.eval_env, config.epic_samples, coverage_rng)
-            if config.epic_samples > 0
-            else None
-        )
-        self.phase: Phase | None = None
-        self.collector: Collector | None = None
+        super().__init__(config, store, run_id, labeller)
 
-    # Phases.
+    def buffer_capacity(self) -> int:
+        """The candidate episodes queries are drawn from, and at least one rollout."""
+        c = self.config
+        return max(c.candidate_episodes * c.max_episode_steps, c.ppo.rollout_steps)
 
-    def run(self, progress_bar: bool) -> None:
-        """Train until the step budget is spent."""
-        from tqdm import tqdm
+    def make_agent(self, obs_dim: int, act_dim: int) -> PPO:
+        """PPO of `--ppo`."""
+        return PPO(obs_dim, act_dim, self.config.ppo, self.device, seed=self.config.seed)
 
-        p, c = self.progress, self.config
-        self.collector = Collector(self.env, self.buffer, p.episode)
-        bar = tqdm(total=c.steps, initial=p.env_step, disable=not progress_bar, unit="step")
-        if p.awaiting is not None:
-            self.finish_session(p.awaiting)
-        while p.env_step < c.steps:
-            self.wait_while_paused()
-            if self.session_due():
-                self.feedback_session()
-            before = p.env_step
-            self.rollout_and_update()
-            if p.env_step >= p.next_eval_step:
-                self.evaluate()
-            if p.env_step // c.checkpoint_every > before // c.checkpoint_every or self.checkpoint_due():
-                self.save_checkpoint()
-            bar.update(p.env_step - before)
-            bar.set_postfix(
-                phase=self.phase, success=f"{p.last_success:.2f}",
-                labels=f"{self.feedback.labels_used()}/{c.feedback}", refresh=False,
-            )  # fmt: skip
-        bar.close()
-        if p.next_eval_step != p.env_step + c.eval_every:  # not just evaluated: one evaluation per step
-            self.evaluate()
-        self.save_checkpoint()
-        self.set_phase("done")
-
-    def session_due(self) -> bool:
-        """Whether a feedback session should start now."""
-        return self.progress.env_step >= self.progress.next_session_step and self.feedback.budget_left() > 0
+    def advance(self) -> None:
+        """Collect one rollout, reward it, and run PPO's epochs on it."""
+        pretraining = self.progress.sessions_trained == 0
+        self.set_phase("pre-training" if pretraining else "learning")
+        rollout = self.collect_rollout(self.rollout_length())
+        reward = self.entropy_reward(rollout) if pretraining else self.learned_reward(rollout)
+        self.update_policy(rollout, reward, epochs=self.config.ppo.unsup_epochs if pretraining else None)
 
     def rollout_length(self) -> int:
         """Steps of the next rollout: PPO's rollout size, cut short by the budget or the next session."""
@@ -137,30 +85,13 @@ class PPOTrainer(RunLoop[PPO]):
             n = min(n, p.next_session_step - p.env_step)
         return n
 
-    def rollout_and_update(self) -> None:
-        """Collect one rollout, reward it, and run PPO's epochs on it."""
-        pretraining = self.progress.sessions_trained == 0
-        self.set_phase("pre-training" if pretraining else "learning")
-        rollout = self.collect_rollout(self.rollout_length())
-        reward = self.entropy_reward(rollout) if pretraining else self.learned_reward(rollout)
-        self.update_policy(rollout, reward, epochs=self.config.ppo.unsup_epochs if pretraining else None)
-
     def collect_rollout(self, n: int) -> Rollout:
         """`n` environment steps with the current policy; the buffer gets every transition."""
         p, collector = self.progress, self.collector
-        assert collector is not None
         actions = np.empty((n, self.env.act_dim), np.float32)
         for t in range(n):
             actions[t] = self.agent.act(torch.from_numpy(collector.obs).to(self.device)).cpu().numpy()
-            finished = collector.step(np.clip(actions[t], -1.0, 1.0))
-            p.env_step += 1
-            p.episode = collector.episode
-            if finished is not None:
-                episode = {
-                    metrics.TRAIN_RETURN: finished.true_return,
-                    metrics.TRAIN_SUCCESS: float(finished.success),
-                }
-                self.metrics.log(p.env_step, episode)
+            self.env_step(np.clip(actions[t], -1.0, 1.0))
         # The buffer's capacity is at least a rollout, so the last n slots are this rollout's.
         slots = (self.buffer.cursor - n + np.arange(n)) % self.buffer.spec.capacity
         return Rollout(slots=slots, act=actions, steps=np.arange(p.env_step - n, p.env_step))
@@ -172,15 +103,17 @@ class PPOTrainer(RunLoop[PPO]):
         return self.state_entropy(states, reference).cpu().numpy()
 
     def learned_reward(self, rollout: Rollout) -> np.ndarray:
-        """Ensemble mean plus beta_t times ensemble std, on the actions as executed.
+        """Ensemble mean plus beta_t times the method's bonus (the ensemble std for `rune`, none for
+        `pebble`, as in `Trainer`), on the actions as executed.
 
         The rollout's transitions are labelled in the buffer by the current ensemble first, so each
         slot records which reward model rewarded it, as in `Trainer`.
         """
         self.feedback.label_new(self.buffer, version=self.progress.sessions_trained)
-        mean, std = self.buffer.ext_reward[rollout.slots], self.buffer.int_reward[rollout.slots]
+        batch = self.buffer.batch(rollout.slots, self.device)
+        bonus = self.intrinsic.bonus(batch).cpu().numpy()
         beta = np.array([self.beta(int(t)) for t in rollout.steps], np.float32)
-        return mean + beta * std
+        return self.buffer.ext_reward[rollout.slots] + beta * bonus
 
     def update_policy(self, rollout: Rollout, reward: np.ndarray, epochs: int | None = None) -> None:
         """GAE and PPO's epochs on a rewarded rollout, then the observation statistics."""
@@ -204,7 +137,3 @@ class PPOTrainer(RunLoop[PPO]):
         """Nothing to relabel (every rollout is rewarded afresh); after pre-training, a fresh critic."""
         if first:
             self.agent.reset_critic()  # PrefPPO: the pre-trained value function valued the entropy reward
-
-    def wait_while_paused(self) -> None:
-        """Checked between rollouts."""
-        self.hold_while_paused()
