@@ -109,8 +109,9 @@ def _fit_reward(args: FitRewardConfig) -> int:
 def _render(args: RenderArgs) -> int:
     from rune.render import render_main
 
-    return render_main(args.run_dir, args.out, query=args.query, segment=args.segment, width=args.width,
-                       height=args.height)  # fmt: skip
+    return render_main(
+        args.run_dir, args.out, query=args.query, segment=args.segment, width=args.width, height=args.height
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

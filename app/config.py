@@ -7,11 +7,11 @@ from typing import Annotated
 
 import tyro
 
-from rune.config import TrainConfig
+from rune.config import TeacherConfig, TrainConfig
 
 SITTING_RUN = TrainConfig(
     feedback=500,
-    teacher="human",
+    teacher=TeacherConfig("human"),
     steps=30_000,
     unsup_steps=4000,
     session_interval=2500,

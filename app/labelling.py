@@ -86,7 +86,7 @@ class LabellingView:
 
     def _show_scripted(self) -> None:
         self._name.visible = self._start.visible = False
-        teacher = self._run.config.teacher
+        teacher = self._run.config.teacher.name
         self._clip.content = notice_html(
             f"This run is labelled by the scripted teacher “{teacher}”: its progress is on the right."
         )

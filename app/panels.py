@@ -155,9 +155,13 @@ class ControlsView:
     def _on_new_run(self) -> None:
         try:
             config = new_run_config(
-                self.app.active.config, self._task.value, self._method.value, self._feedback.value,
-                self._beta0.value, self._rho.value,
-            )  # fmt: skip
+                self.app.active.config,
+                self._task.value,
+                self._method.value,
+                self._feedback.value,
+                self._beta0.value,
+                self._rho.value,
+            )
         except FormError as error:
             self._form_message.content = f"**Not started:** {plain(error)}"
             return

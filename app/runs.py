@@ -43,7 +43,7 @@ class ActiveRun:
     @property
     def human(self) -> bool:
         """True when people label it (else a scripted teacher in the trainer does)."""
-        return self.config.teacher == "human"
+        return self.config.teacher.human
 
 
 def fresh_run_dir(root: Path, name: str) -> Path:

@@ -438,7 +438,7 @@ def prepare(config: ServeConfig) -> ServeConfig:
 def startup_lines(app: App) -> list[str]:
     """What `rune serve` prints once the app listens: both addresses, and a warning if it is exposed."""
     run = app.active
-    teacher = "people in the browser" if run.human else f"the scripted teacher {run.config.teacher!r}"
+    teacher = "people in the browser" if run.human else f"the scripted teacher {run.config.teacher.name!r}"
     assert app.server is not None, "start the app first"
     warning = exposure_warning(app.config.host, app.server.get_port())
     return [

@@ -38,7 +38,7 @@ select_backend()  # before MetaWorld imports mujoco
 from app.clips import OpenQueries  # noqa: E402
 from app.config import ServeConfig  # noqa: E402
 from app.server import App  # noqa: E402
-from rune.config import TrainConfig  # noqa: E402
+from rune.config import TeacherConfig, TrainConfig  # noqa: E402
 from rune.envs import MetaWorldEnv  # noqa: E402
 from rune.store import NewQuery, Store  # noqa: E402
 from rune.types import Segment  # noqa: E402
@@ -102,7 +102,9 @@ def rollout(episodes: int, seed: int = 0) -> list[Segment]:
 
 def make_run(run_dir: Path, queries: int) -> tuple[TrainConfig, list[int]]:
     """A run with one open session of `queries` pairs; returns its config and its segment ids."""
-    config = TrainConfig(task=TASK, teacher="human", feedback=10_000, segment_length=LENGTH, run_dir=run_dir)
+    config = TrainConfig(
+        task=TASK, teacher=TeacherConfig("human"), feedback=10_000, segment_length=LENGTH, run_dir=run_dir
+    )
     with Store.open(run_dir) as store:
         store.create_run(run_dir.name, json.loads(json.dumps(dataclasses.asdict(config), default=str)))
         store.set_run_status(run_dir.name, "running")

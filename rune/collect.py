@@ -67,9 +67,16 @@ class Collector:
         physics = self.env.physics_state()
         result = self.env.step(action)
         self.buffer.add(
-            self.obs, action, result.obs, result.reward, result.terminated, result.truncated,
-            physics, self.episode, self.step_in_episode,
-        )  # fmt: skip
+            self.obs,
+            action,
+            result.obs,
+            result.reward,
+            result.terminated,
+            result.truncated,
+            physics,
+            self.episode,
+            self.step_in_episode,
+        )
         self.episode_return += result.reward
         self.episode_success |= result.success
         self.step_in_episode += 1

@@ -6,7 +6,9 @@ import dataclasses
 import math
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from rune.envs import Goals
 from rune.ppo import PPOConfig
@@ -19,6 +21,44 @@ pre-training, the upper bound the paper's figures plot."""
 
 PPO_METHODS: tuple[Method, ...] = ("rune", "pebble")
 """Methods PrefPPO supports (the paper compares PrefPPO with and without RUNE)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TeacherConfig:
+    """Who labels a run: people, or one of B-Pref's scripted teachers with its parameters.
+
+    A parameter left unset keeps the named teacher's preset (`teachers.scripted.TEACHERS`).
+    """
+
+    name: Annotated[str, tyro.conf.arg(aliases=("--teacher",))] = "oracle"
+    """Who labels: a scripted teacher (oracle, noisy, myopic, mistake, skip, equal: B-Pref's
+    models) or `human` (people in the browser, `rune serve` only)."""
+    beta: Annotated[float | None, tyro.conf.arg(aliases=("--teacher-beta",))] = None
+    """Rationality: the Bradley-Terry temperature of a stochastic teacher."""
+    gamma: Annotated[float | None, tyro.conf.arg(aliases=("--teacher-gamma",))] = None
+    """Myopic discount over a segment's steps (1 weighs all equally)."""
+    eps: Annotated[float | None, tyro.conf.arg(aliases=("--teacher-eps",))] = None
+    """Mistake probability (the label flipped)."""
+    skip: Annotated[float | None, tyro.conf.arg(aliases=("--teacher-skip",))] = None
+    """Skip threshold, a fraction of the recent-return margin."""
+    equal: Annotated[float | None, tyro.conf.arg(aliases=("--teacher-equal",))] = None
+    """Equal threshold, a fraction of the recent-return margin."""
+
+    @property
+    def human(self) -> bool:
+        """Whether people label the run (through the app) rather than a scripted teacher."""
+        return self.name == "human"
+
+    def overrides(self) -> dict[str, float]:
+        """The parameters set here, by the names `teachers.make_teacher` takes."""
+        values = {
+            "beta": self.beta,
+            "gamma": self.gamma,
+            "eps": self.eps,
+            "skip": self.skip,
+            "equal": self.equal,
+        }
+        return {name: value for name, value in values.items() if value is not None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,19 +75,8 @@ class TrainConfig:
     """Exploration bonus added to the learned reward (or `task-reward`: no learned reward at all)."""
     algo: Literal["sac", "ppo"] = "sac"
     """RL algorithm: `sac` (PEBBLE) or `ppo` (PrefPPO)."""
-    teacher: str = "oracle"
-    """Who labels: a scripted teacher (oracle, noisy, myopic, mistake, skip, equal: B-Pref's
-    models) or `human` (people in the browser, `rune serve` only)."""
-    teacher_beta: float | None = None
-    """Override the teacher's rationality (Bradley-Terry temperature; unset keeps the preset)."""
-    teacher_gamma: float | None = None
-    """Override the teacher's myopic discount over a segment's steps (1 weighs all equally)."""
-    teacher_eps: float | None = None
-    """Override the teacher's mistake probability (the label flipped)."""
-    teacher_skip: float | None = None
-    """Override the skip threshold, a fraction of the recent-return margin."""
-    teacher_equal: float | None = None
-    """Override the equal threshold, a fraction of the recent-return margin."""
+    teacher: TeacherConfig = dataclasses.field(default_factory=lambda: TeacherConfig())
+    """Who labels, and the scripted teacher's parameters."""
     feedback: int = 1000
     """Total label budget."""
     steps: int = 500_000
@@ -186,8 +215,8 @@ def validate(config: TrainConfig) -> None:
     for name, value in counts.items():
         if value < 0:
             raise ConfigError(f"--{name} must not be negative, got {value}")
-    if config.algo == "sac" and config.seed_steps < config.sac.batch_size:
-        raise ConfigError(f"--seed-steps must be at least the SAC batch size ({config.sac.batch_size})")
+    if config.algo == "sac" and config.seed_steps < config.sac.sizes.batch_size:
+        raise ConfigError(f"--seed-steps must be at least the SAC batch size ({config.sac.sizes.batch_size})")
     if config.algo == "ppo":
         _validate_ppo(config)
     if config.segment_length > config.max_episode_steps:

@@ -140,9 +140,17 @@ def cell_config(config: ExperimentConfig, cell: Cell, resume: bool) -> TrainConf
     """The `TrainConfig` of one cell: the base options with the cell's own."""
     threads = config.base.threads or max(1, (os.cpu_count() or 1) // max(1, config.workers))
     return dataclasses.replace(
-        config.base, task=cell.task, algo=cell.algo, method=cell.method, feedback=cell.feedback,
-        seed=cell.seed, run_dir=cell.run_dir(config.out), resume=resume, progress=False, threads=threads,
-    )  # fmt: skip
+        config.base,
+        task=cell.task,
+        algo=cell.algo,
+        method=cell.method,
+        feedback=cell.feedback,
+        seed=cell.seed,
+        run_dir=cell.run_dir(config.out),
+        resume=resume,
+        progress=False,
+        threads=threads,
+    )
 
 
 def cell_state(run_dir: Path) -> RunState:
@@ -444,22 +452,25 @@ def write_summary(config: ExperimentConfig) -> str:
     results = collect_results(config)
     curves = plot_curves(results, config.out / "curves")
     base = config.base
-    text = "\n".join([
-        "# Experiment summary",
-        "",
-        f"Results protocol: a run's success rate and true return are those of the deterministic policy "
-        f"averaged over its last {FINAL_EVALUATIONS} evaluations ({base.eval_episodes} episodes each, "
-        f"every {base.eval_every} environment steps, {base.steps} in all"
-        f"{'' if base.eval_episodes >= PROTOCOL_EPISODES else f'; the protocol asks {PROTOCOL_EPISODES}'});"
-        f" training success is the share of training episodes that succeeded over the same span. Each "
-        f"cell is the mean ± sample std over its finished seeds (the Seeds column); teacher "
-        f"`{base.teacher}`.",
-        "",
-        summary_table(results),
-        "",
-        *[f"![{p.stem}](curves/{p.name})" for p in curves],
-        "",
-    ])  # fmt: skip
+    short = "" if base.eval_episodes >= PROTOCOL_EPISODES else f"; the protocol asks {PROTOCOL_EPISODES}"
+    text = "\n".join(
+        [
+            "# Experiment summary",
+            "",
+            f"Results protocol: a run's success rate and true return are those of the deterministic policy "
+            f"averaged over its last {FINAL_EVALUATIONS} evaluations ({base.eval_episodes} episodes each, "
+            f"every {base.eval_every} environment steps, {base.steps} in all"
+            f"{short});"
+            f" training success is the share of training episodes that succeeded over the same span. Each "
+            f"cell is the mean ± sample std over its finished seeds (the Seeds column); teacher "
+            f"`{base.teacher.name}`.",
+            "",
+            summary_table(results),
+            "",
+            *[f"![{p.stem}](curves/{p.name})" for p in curves],
+            "",
+        ]
+    )
     (config.out / "summary.md").write_text(text)
     return text
 
@@ -469,8 +480,15 @@ def write_summary(config: ExperimentConfig) -> str:
 # --------------------------------------------------------------------------------------------------
 
 
-PER_CELL = {"task": "tasks", "algo": "algos", "method": "methods", "feedback": "feedback", "seed": "seeds",
-            "run_dir": "out", "resume": None}  # fmt: skip
+PER_CELL = {
+    "task": "tasks",
+    "algo": "algos",
+    "method": "methods",
+    "feedback": "feedback",
+    "seed": "seeds",
+    "run_dir": "out",
+    "resume": None,
+}
 """Options of `base` that each cell sets, and the grid option to use instead."""
 
 
@@ -490,8 +508,8 @@ def _check(config: ExperimentConfig) -> None:
         raise RayClusterError("--ray-address needs Ray: pip install 'rune-hitl[ray]'")
     if config.workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {config.workers}")
-    if config.base.teacher == "human":
-        raise ConfigError("--base.teacher human needs people: experiments use scripted teachers")
+    if config.base.teacher.human:
+        raise ConfigError("--teacher human needs people: experiments use scripted teachers")
     cells = grid(config)
     if not cells:
         raise ConfigError("the grid is empty: give at least one task, algo, method, budget and seed")

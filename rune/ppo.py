@@ -354,10 +354,13 @@ class PPO:
         values, next_values = value.cpu().numpy(), next_value.cpu().numpy()
         advantage, target = gae(reward, values, next_values, terminated, episode_end, c.gamma, c.gae_lambda)
         return RolloutBatch(
-            obs=obs, act=act, log_prob=log_prob, value=value,
+            obs=obs,
+            act=act,
+            log_prob=log_prob,
+            value=value,
             advantage=torch.from_numpy(advantage).to(self.device),
             value_target=torch.from_numpy(target).to(self.device),
-        )  # fmt: skip
+        )
 
     def minibatches(self, n: int) -> list[torch.Tensor]:
         """A random partition of `range(n)` into index tensors of at most `minibatch_size`."""
@@ -374,9 +377,14 @@ class PPO:
                 steps += 1
         policy, value, entropy, kl, clipped = (float(x) for x in totals / max(steps, 1))
         return PPOStats(
-            policy_loss=policy, value_loss=value, entropy=entropy, approx_kl=kl, clip_fraction=clipped,
-            explained_variance=explained_variance(batch.value, batch.value_target), steps=steps,
-        )  # fmt: skip
+            policy_loss=policy,
+            value_loss=value,
+            entropy=entropy,
+            approx_kl=kl,
+            clip_fraction=clipped,
+            explained_variance=explained_variance(batch.value, batch.value_target),
+            steps=steps,
+        )
 
     def _step(self, batch: RolloutBatch, index: torch.Tensor, clip_range: float) -> np.ndarray:
         """One gradient step on a minibatch; returns policy loss, value loss, entropy, KL, clip fraction."""

@@ -54,9 +54,12 @@ class Schedule:
     def of(cls, config: TrainConfig) -> Schedule:
         """The schedule `config` trains on."""
         return cls(
-            first_session=config.first_session_step(), interval=config.session_interval, steps=config.steps,
-            budget=config.feedback, session_size=config.session_size,
-        )  # fmt: skip
+            first_session=config.first_session_step(),
+            interval=config.session_interval,
+            steps=config.steps,
+            budget=config.feedback,
+            session_size=config.session_size,
+        )
 
     def next_session_step(self, last_session: int | None) -> int:
         """Env step of the session after `last_session` (None: before the first).
@@ -146,7 +149,16 @@ def config_record(config: TrainConfig) -> dict[str, Any]:
 
 
 def config_from_record(stored: Mapping[str, Any]) -> TrainConfig:
-    """Inverse of `config_record`: unknown fields are ignored, missing ones take their defaults."""
+    """Inverse of `config_record`: unknown fields are ignored, missing ones take their defaults.
+
+    Records written while the teacher was a name beside five `teacher_*` options are read too.
+    """
+    if isinstance(stored.get("teacher"), str):
+        stored = dict(stored)
+        options = {
+            key: stored.pop(f"teacher_{key}", None) for key in ("beta", "gamma", "eps", "skip", "equal")
+        }
+        stored["teacher"] = {"name": stored["teacher"], **options}
     config: TrainConfig = _rebuild(TrainConfig(), stored)
     return config
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
-from typing import Any, TypedDict
+from typing import Any, Literal, NamedTuple, TypedDict
 
 import torch
 from torch import nn
@@ -25,16 +25,42 @@ LOG_NORMAL_AND_SQUASH = 0.5 * math.log(2 * math.pi) + 2 * math.log(2.0)
 """The constant part, per action dimension, of minus a squashed Gaussian's log-density."""
 
 
+SACProfile = Literal["paper", "cpu"]
+"""Named network and batch sizes of SAC (`SAC_PROFILES`)."""
+
+SAC_PROFILES: dict[str, tuple[int, int, int]] = {"paper": (256, 3, 512), "cpu": (256, 2, 256)}
+"""(hidden units, hidden layers, batch size) of each profile: `paper` is the paper's SAC table for
+MetaWorld (sized for GPUs); `cpu` is the cheapest profile that learned door-close-v3 as fast in
+steps in the profile study (BENCHMARKS.md), so it learns faster in wall time on a CPU."""
+
+
+class SACSizes(NamedTuple):
+    """The network and batch sizes a `SACConfig` resolves to."""
+
+    hidden: int
+    """Units per hidden layer of actor and critics."""
+    n_hidden_layers: int
+    """Hidden layers of actor and critics."""
+    batch_size: int
+    """Transitions per gradient step."""
+
+
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
-    """SAC hyperparameters; defaults are the paper's SAC table for MetaWorld."""
+    """SAC hyperparameters; defaults are the paper's SAC table for MetaWorld.
 
-    hidden: int = 256
-    """Units per hidden layer of actor and critics."""
-    n_hidden_layers: int = 3
-    """Hidden layers of actor and critics."""
-    batch_size: int = 512
-    """Transitions per gradient step."""
+    `profile` names the network and batch sizes; `hidden`, `n_hidden_layers` and `batch_size`
+    override them where set (not 0). Read the sizes in use from `sizes`.
+    """
+
+    profile: SACProfile = "paper"
+    """Network and batch sizes: `paper` (256x3, batch 512: the paper's) or `cpu` (256x2, batch 256)."""
+    hidden: int = 0
+    """Units per hidden layer of actor and critics (0: the profile's)."""
+    n_hidden_layers: int = 0
+    """Hidden layers of actor and critics (0: the profile's)."""
+    batch_size: int = 0
+    """Transitions per gradient step (0: the profile's)."""
     actor_lr: float = 3e-4
     """Actor learning rate."""
     critic_lr: float = 3e-4
@@ -55,6 +81,16 @@ class SACConfig:
     """Upper bound of the actor's log standard deviation."""
     adam_betas: tuple[float, float] = (0.9, 0.999)
     """Adam's (beta1, beta2) for all three optimisers."""
+
+    def __post_init__(self) -> None:
+        if self.profile not in SAC_PROFILES:
+            raise ValueError(f"unknown SAC profile {self.profile!r}: choose one of {', '.join(SAC_PROFILES)}")
+
+    @property
+    def sizes(self) -> SACSizes:
+        """The sizes in use: the profile's, with any size set here instead."""
+        hidden, layers, batch = SAC_PROFILES[self.profile]
+        return SACSizes(self.hidden or hidden, self.n_hidden_layers or layers, self.batch_size or batch)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,7 +141,13 @@ class Actor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig, generator: torch.Generator) -> None:
         super().__init__()
         self.net = StackedMLP(
-            1, obs_dim, config.hidden, 2 * act_dim, config.n_hidden_layers, generator, init="orthogonal"
+            1,
+            obs_dim,
+            config.sizes.hidden,
+            2 * act_dim,
+            config.sizes.n_hidden_layers,
+            generator,
+            init="orthogonal",
         )
         self.log_std_min = config.log_std_min
         self.log_std_max = config.log_std_max
@@ -189,10 +231,8 @@ class SAC:
         self.critic_updates = 0
 
     def _new_critic(self, generator: torch.Generator) -> StackedMLP:
-        c = self.config
-        net = StackedMLP(
-            2, self.obs_dim + self.act_dim, c.hidden, 1, c.n_hidden_layers, generator, init="orthogonal"
-        )
+        hidden, layers, _ = self.config.sizes
+        net = StackedMLP(2, self.obs_dim + self.act_dim, hidden, 1, layers, generator, init="orthogonal")
         return net.to(self.device)
 
     def _adam(self, params: object, lr: float) -> torch.optim.Adam:

@@ -40,9 +40,15 @@ from rune.sac import SAC
 from rune.store import Store, StoreError
 
 Phase = Literal[
-    "collecting", "pre-training", "waiting for labels", "training the reward model", "relabelling",
-    "learning", "paused", "done",
-]  # fmt: skip
+    "collecting",
+    "pre-training",
+    "waiting for labels",
+    "training the reward model",
+    "relabelling",
+    "learning",
+    "paused",
+    "done",
+]
 """What the trainer is doing, as shown to people."""
 
 Labeller = Callable[[], object]
@@ -127,9 +133,12 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.buffer = ReplayBuffer(BufferSpec(self.buffer_capacity(), obs_dim, act_dim, self.env.physics_dim))
         self.agent = self.make_agent(obs_dim, act_dim)
         self.ensemble = RewardEnsemble(
-            obs_dim, act_dim, n_members=config.ensemble_size, device=self.device,
+            obs_dim,
+            act_dim,
+            n_members=config.ensemble_size,
+            device=self.device,
             generator=torch.Generator().manual_seed(config.seed + 2),
-        )  # fmt: skip
+        )
         self.intrinsic = _intrinsic_for(config, obs_dim, act_dim, self.device, self.reference_states)
         self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
         self.beta = ExponentialDecay(*config.bonus_weight())
@@ -193,9 +202,11 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             bar.update(p.env_step - before)
             if progress_bar and _crossed(before, p.env_step, POSTFIX_EVERY):  # counting labels is a query
                 bar.set_postfix(
-                    phase=self.phase, success=f"{p.last_success:.2f}",
-                    labels=f"{self.feedback.labels_used()}/{c.feedback}", refresh=False,
-                )  # fmt: skip
+                    phase=self.phase,
+                    success=f"{p.last_success:.2f}",
+                    labels=f"{self.feedback.labels_used()}/{c.feedback}",
+                    refresh=False,
+                )
         bar.close()
         if p.next_eval_step != p.env_step + c.eval_every:  # not evaluated at this very step
             self.evaluate()
@@ -401,7 +412,7 @@ class Trainer(RunLoop[SAC]):
 
     def pretrain_step(self) -> None:
         """SAC on the normalised k-NN state-entropy reward (PEBBLE's unsupervised phase)."""
-        batch = self.buffer.sample(self.config.sac.batch_size, self.rng, self.device)
+        batch = self.buffer.sample(self.config.sac.sizes.batch_size, self.rng, self.device)
         reference = torch.from_numpy(self.buffer.obs[: self.buffer.size]).to(self.device)
         reward = self.state_entropy(batch.obs, reference)
         self.agent.update(dataclasses.replace(batch, ext_reward=reward, int_reward=torch.zeros_like(reward)))
@@ -414,14 +425,14 @@ class Trainer(RunLoop[SAC]):
         reward nobody computed.
         """
         self.feedback.label_new(self.buffer, version=self.progress.sessions_trained)
-        batch = self.buffer.sample(self.config.sac.batch_size, self.rng, self.device)
+        batch = self.buffer.sample(self.config.sac.sizes.batch_size, self.rng, self.device)
         self.intrinsic.observe(batch)
         batch = dataclasses.replace(batch, int_reward=self.intrinsic.bonus(batch))
         self.agent.update(batch, beta=self.beta(self.progress.env_step))
 
     def task_reward_step(self) -> None:
         """SAC on the environment's own reward: the `task-reward` upper bound."""
-        batch = self.buffer.sample(self.config.sac.batch_size, self.rng, self.device, task_reward=True)
+        batch = self.buffer.sample(self.config.sac.sizes.batch_size, self.rng, self.device, task_reward=True)
         self.agent.update(batch)
 
     def learned_from_session(self, first: bool) -> None:
@@ -542,7 +553,7 @@ def _record_error(store: Store, run_id: str, error: BaseException) -> None:
 
 def train_main(config: TrainConfig, labeller_factory: LabellerFactory) -> int:
     """`rune train`: a headless run with a scripted teacher; clear one-line errors on bad input."""
-    if config.teacher == "human":
+    if config.teacher.human:
         print("rune train: --teacher human needs people: use `rune serve` for that", file=sys.stderr)
         return 2
     try:

@@ -123,9 +123,13 @@ class PPOTrainer(RunLoop[PPO]):
             return torch.from_numpy(array).to(self.device)
 
         batch = self.agent.rollout_batch(
-            tensor(b.obs[s]), tensor(rollout.act), tensor(b.next_obs[s]), reward,
-            terminated=b.terminated[s], episode_end=b.terminated[s] | b.truncated[s],
-        )  # fmt: skip
+            tensor(b.obs[s]),
+            tensor(rollout.act),
+            tensor(b.next_obs[s]),
+            reward,
+            terminated=b.terminated[s],
+            episode_end=b.terminated[s] | b.truncated[s],
+        )
         clip = linear_clip_range(c.ppo.clip_range, self.progress.env_step, c.steps, c.ppo.clip_decay)
         stats = self.agent.update(batch, c.ppo.epochs if epochs is None else epochs, clip)
         self.agent.observe(batch.obs)

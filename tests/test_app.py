@@ -33,7 +33,7 @@ from app.stats import (
     steps_per_second,
 )
 from app.trainer_process import SpawnedTrainer, config_from_stored, describe_exit
-from rune.config import TrainConfig
+from rune.config import TeacherConfig, TrainConfig
 from rune.envs import MetaWorldEnv
 from rune.rundir import Schedule
 from rune.store import LabelledQuery, Metric, NewQuery, Store, StoreError
@@ -78,7 +78,7 @@ def make_run(
 ) -> TrainConfig:
     """A run directory whose store holds a running run and `queries` pending pairs of session 0."""
     fields: dict[str, object] = {"feedback": 100, "segment_length": segments[0].length, **overrides}
-    config = TrainConfig(task=TASK, teacher=teacher, run_dir=run_dir, **fields)  # type: ignore[arg-type]
+    config = TrainConfig(task=TASK, teacher=TeacherConfig(teacher), run_dir=run_dir, **fields)  # type: ignore[arg-type]
     run_id = run_dir.name
     with Store.open(run_dir) as store:
         store.create_run(run_id, json.loads(json.dumps(dataclasses.asdict(config), default=str)))
@@ -239,7 +239,7 @@ def test_instruction_comes_from_the_task_list_with_a_default() -> None:
 
 
 def test_new_run_form_refuses_bad_input_with_a_clear_message(tmp_path: Path) -> None:
-    base = TrainConfig(run_dir=tmp_path / "runs" / "first", teacher="human")
+    base = TrainConfig(run_dir=tmp_path / "runs" / "first", teacher=TeacherConfig("human"))
     with pytest.raises(
         FormError, match=r"unknown MetaWorld task 'door-clse-v3'\. Did you mean door-close-v3"
     ):
@@ -257,7 +257,7 @@ def test_new_run_form_refuses_bad_input_with_a_clear_message(tmp_path: Path) -> 
         with pytest.raises(FormError, match="--beta0 must be a finite number"):
             new_run_config(base, TASK, "rune", 500, beta0, 1e-5)
     config = new_run_config(base, " door-open-v3 ", "pebble", 200, 0.1, 1e-4)
-    assert (config.task, config.method, config.feedback, config.teacher) == (
+    assert (config.task, config.method, config.feedback, config.teacher.name) == (
         "door-open-v3",
         "pebble",
         200,
@@ -312,6 +312,24 @@ def test_a_stored_config_rebuilds_the_same_train_config(tmp_path: Path) -> None:
     stored = json.loads(json.dumps(dataclasses.asdict(config), default=str))
     stored["from_a_newer_version"] = 1
     assert config_from_stored(stored, tmp_path / "r") == config
+
+
+def test_a_config_stored_with_flat_teacher_options_still_reads(tmp_path: Path) -> None:
+    stored = json.loads(json.dumps(dataclasses.asdict(TrainConfig(run_dir=tmp_path / "r")), default=str))
+    del stored["teacher"]
+    stored.update(teacher="noisy", teacher_beta=2.5, teacher_gamma=None, teacher_eps=0.1)
+    teacher = config_from_stored(stored, tmp_path / "r").teacher
+    assert teacher == TeacherConfig("noisy", beta=2.5, eps=0.1)
+    assert teacher.overrides() == {"beta": 2.5, "eps": 0.1}
+
+
+def test_teacher_flags_keep_their_names_beside_the_nested_ones() -> None:
+    import tyro
+
+    args = ["--teacher", "noisy", "--teacher-beta", "2", "--teacher.eps", "0.1"]
+    assert tyro.cli(TrainConfig, args=args).teacher == TeacherConfig("noisy", beta=2.0, eps=0.1)
+    serve = tyro.cli(ServeConfig, args=["--teacher", "oracle"])
+    assert serve.train.teacher.name == "oracle" and serve.train.feedback == 500
 
 
 # The clip worker's queue.

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from rune.buffer import ReplayBuffer
-from rune.config import TrainConfig
+from rune.config import TeacherConfig, TrainConfig
 from rune.ppo import PPOConfig
 from rune.sac import SACConfig
 from rune.store import Store
@@ -23,7 +23,7 @@ from rune.train_ppo import PPOTrainer, Rollout
 from teachers import labeller_for
 
 TINY = TrainConfig(
-    task="reach-v3", teacher="oracle", feedback=20, steps=900, seed_steps=200, unsup_steps=200,
+    task="reach-v3", teacher=TeacherConfig("oracle"), feedback=20, steps=900, seed_steps=200, unsup_steps=200,
     session_interval=250, session_size=10, segment_length=10, max_episode_steps=100, eval_every=10_000,
     eval_episodes=1, checkpoint_every=10_000, ensemble_size=2, epic_samples=0, progress=False, threads=1,
     reset_updates=5, sac=SACConfig(hidden=32, batch_size=64),

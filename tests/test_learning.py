@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from rune import metrics
-from rune.config import TrainConfig
+from rune.config import TeacherConfig, TrainConfig
 from rune.envs import MetaWorldEnv
 from rune.experiment import read_metrics
 from rune.rundir import RunDir
@@ -27,7 +27,7 @@ from rune.train import run_training
 from teachers import labeller_for
 
 RUN = TrainConfig(
-    task="reach-v3", goals="mt1", method="pebble", teacher="oracle", feedback=200, steps=6000,
+    task="reach-v3", goals="mt1", method="pebble", teacher=TeacherConfig("oracle"), feedback=200, steps=6000,
     seed_steps=1000, unsup_steps=0, session_interval=100, session_size=100, segment_length=25,
     max_episode_steps=50, reward_epochs=50, eval_every=6000, eval_episodes=10, checkpoint_every=100_000,
     ensemble_size=3, epic_samples=1000, progress=False, threads=1,

@@ -1,8 +1,9 @@
 import dataclasses
 
+import pytest
 import torch
 
-from rune.sac import SAC, Batch, SACConfig
+from rune.sac import SAC, SAC_PROFILES, Batch, SACConfig
 
 SMALL = SACConfig(hidden=32, n_hidden_layers=2, batch_size=64)
 
@@ -115,3 +116,19 @@ def test_actor_and_critics_start_as_pytorch_sac_does_orthogonal_with_zero_biases
             assert torch.count_nonzero(bias) == 0
     agent.reset_critic()
     torch.testing.assert_close(agent.critic.biases[0].detach(), torch.zeros_like(agent.critic.biases[0]))
+
+
+def test_profiles_name_the_sizes_and_explicit_sizes_override_them() -> None:
+    import tyro
+
+    from app.config import ServeConfig
+
+    assert SACConfig().sizes == (256, 3, 512)
+    assert SACConfig(profile="cpu").sizes == SAC_PROFILES["cpu"]
+    assert SACConfig(profile="cpu", hidden=64).sizes == (64, *SAC_PROFILES["cpu"][1:])
+    serve = tyro.cli(ServeConfig, args=["--sac.profile", "paper"]).train.sac
+    assert serve.sizes == SAC_PROFILES["paper"]
+    agent = SAC(11, 3, SACConfig(profile="cpu", hidden=16), torch.device("cpu"), seed=0)
+    assert len(agent.actor.net.weights) == SAC_PROFILES["cpu"][1] + 1
+    with pytest.raises(ValueError, match="unknown SAC profile 'gpu'"):
+        SACConfig(profile="gpu")  # type: ignore[arg-type]

@@ -22,7 +22,7 @@ from app.messages import ProblemLog
 from app.runs import ActiveRun
 from app.session import REPEAT_GUARD_SECONDS, LabellingSession, Screen, Update
 from app.stats import RunSnapshot
-from rune.config import TrainConfig
+from rune.config import TeacherConfig, TrainConfig
 from rune.store import Store, store_path
 
 LEASE = 300.0
@@ -68,7 +68,7 @@ def open_run(run_dir: Path, queries: int, teacher: str = "human", busy_timeout: 
     store.create_run(run_dir.name, {})
     if queries:
         seed_queries(store, run_dir.name, queries, np.random.default_rng(0))
-    return ActiveRun(TrainConfig(run_dir=run_dir, teacher=teacher), store)  # type: ignore[arg-type]
+    return ActiveRun(TrainConfig(run_dir=run_dir, teacher=TeacherConfig(teacher)), store)
 
 
 def waiting(run: ActiveRun, count: int = 1) -> RunSnapshot:
