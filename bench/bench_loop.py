@@ -1,6 +1,6 @@
 """Where a training loop's time goes: the real `rune train` loop against the sum of its parts.
 
-    .venv/bin/python bench/bench_loop.py [--steps 7500] [--profile paper] [--sb3-steps 1000]
+    .venv/bin/python bench/bench_loop.py [--steps 7500] [--profile paper] [--sizes 256,3,256] [--sb3-steps 1000]
 
 Runs `run_training` in this process on door-close-v3, twice: `--method task-reward` (SAC on the
 environment's reward, the loop Stable-Baselines3's `SAC.learn` also runs) and `--method rune` with
@@ -38,6 +38,7 @@ from rune.runtime import retain_freed_memory
 from rune.sac import SAC, SACConfig, SACSizes
 from teachers import labeller_for
 
+EVALUATION = "evaluation (10 episodes every 2500 steps)"
 PARTS: dict[str, list[tuple[type, str]]] = {
     "SAC update (with its minibatch)": [(SAC, "update"), (ReplayBuffer, "sample")],
     "env step": [(MetaWorldEnv, "step")],
@@ -48,7 +49,7 @@ PARTS: dict[str, list[tuple[type, str]]] = {
     "query selection": [(FeedbackLoop, "ask")],
     "scripted teacher": [(FeedbackLoop, "wait")],
     "pre-training reward (k-NN state entropy)": [(StateEntropyReward, "__call__")],
-    "evaluation (10 episodes every 2500 steps)": [(train.RunLoop, "evaluate")],
+    EVALUATION: [(train.RunLoop, "evaluate")],
     "checkpoints": [(train.RunLoop, "save_checkpoint")],
 }
 """Each part of a loop step and the calls that make it up."""
@@ -60,9 +61,14 @@ class Timers:
     def __init__(self) -> None:
         self.seconds: dict[str, float] = collections.defaultdict(float)
         self.depth = 0
+        self.counting = False
+        """Whether the loop is running: calls before it (set-up, the first checkpoint) do not count."""
 
     @contextmanager
     def part(self, name: str) -> Iterator[None]:
+        if not self.counting:
+            yield
+            return
         self.depth += 1
         start = time.perf_counter()
         try:
@@ -100,9 +106,9 @@ def timed_run(config: TrainConfig) -> tuple[float, dict[str, float]]:
     run = train.RunLoop.run
 
     def timed_loop(self: train.RunLoop[Any], progress_bar: bool) -> None:
-        start = time.perf_counter()
+        timers.counting, start = True, time.perf_counter()
         run(self, progress_bar)
-        loop["seconds"] = time.perf_counter() - start
+        loop["seconds"], timers.counting = time.perf_counter() - start, False
 
     undo = instrument(timers)
     train.RunLoop.run = timed_loop  # type: ignore[method-assign]
@@ -153,11 +159,13 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=7500, help="env steps of each run")
     parser.add_argument("--profile", default="paper", help="--sac.profile of both runs")
     parser.add_argument("--sb3-steps", type=int, default=1000, help="env steps of SB3's loop (0: skip it)")
+    parser.add_argument("--sizes", default="", help="HIDDEN,LAYERS,BATCH instead of the profile's")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     retain_freed_memory()
-    sac = SACConfig(profile=args.profile)
+    hidden, layers, batch = (int(n) for n in args.sizes.split(",")) if args.sizes else (0, 0, 0)
+    sac = SACConfig(profile=args.profile, hidden=hidden, n_hidden_layers=layers, batch_size=batch)
     sizes = sac.sizes
     base = TrainConfig(
         task="door-close-v3", steps=args.steps, seed_steps=1000, unsup_steps=1500, session_interval=2500,
@@ -168,18 +176,19 @@ def main() -> None:
         f"door-close-v3, --sac.profile {args.profile} ({sizes.hidden}x{sizes.n_hidden_layers}, batch "
         f"{sizes.batch_size}), {args.threads} torch threads"
     )
+    ours = 0.0
     with tempfile.TemporaryDirectory() as tmp:
         for method in ("task-reward", "rune"):
             config = dataclasses.replace(base, method=method, run_dir=Path(tmp) / method)
             wall, parts = timed_run(config)
             report(f"rune train --method {method}", args.steps, wall, parts)
-            if method == "task-reward":
-                ours = args.steps / wall
+            if method == "task-reward":  # SB3's loop evaluates nothing: compare without evaluations
+                ours = args.steps / (wall - parts.get(EVALUATION, 0.0))
     if args.sb3_steps:
         theirs = sb3_steps_per_s(args.sb3_steps, sizes)
         print(
-            f"\ntask-reward loop: ours {ours:.1f} env steps/s (evaluations and checkpoints included), "
-            f"SB3 {theirs:.1f} env steps/s (none): {ours / theirs:.2f}x"
+            f"\ntask-reward loop without its evaluations: ours {ours:.1f} env steps/s, "
+            f"SB3 {theirs:.1f} env steps/s: {ours / theirs:.2f}x"
         )
 
 
