@@ -1,6 +1,7 @@
 """Where a training loop's time goes: the real `rune train` loop against the sum of its parts.
 
-    .venv/bin/python bench/bench_loop.py [--steps 7500] [--profile paper] [--sizes 256,3,256] [--sb3-steps 1000]
+    .venv/bin/python bench/bench_loop.py [--steps 7500] [--profile paper] [--sizes 256,3,256]
+        [--sb3-steps 1000]
 
 Runs `run_training` in this process on door-close-v3, twice: `--method task-reward` (SAC on the
 environment's reward, the loop Stable-Baselines3's `SAC.learn` also runs) and `--method rune` with
