@@ -1,6 +1,6 @@
 """SAC speed at the paper's MetaWorld size, side by side with Stable-Baselines3 in one run.
 
-    .venv/bin/python bench/bench_sac.py [--updates 200] [--loop-steps 1000] [--processes 3]
+    .venv/bin/python bench/bench_sac.py [--updates 200] [--loop-steps 1000] [--processes 3] [--bfloat16]
 
 Rows: the arithmetic floor (FLOPs of one update at the measured large-matmul rate), one update of
 ours and of SB3 on a fixed replay buffer, and env steps per second of a training loop with one
@@ -71,10 +71,10 @@ def filled_buffer(n: int) -> ReplayBuffer:
     return buffer
 
 
-def ours_update_ms(updates: int) -> float:
+def ours_update_ms(updates: int, config: SACConfig | None = None) -> float:
     torch.set_num_threads(2)
     retain_freed_memory()  # as `rune train` does; SB3 gets it too, so the code is what differs
-    agent = SAC(OBS, ACT, SACConfig(), torch.device("cpu"), seed=0)
+    agent = SAC(OBS, ACT, config or SACConfig(), torch.device("cpu"), seed=0)
     buffer, rng = filled_buffer(10_000), np.random.default_rng(0)
     for _ in range(10):
         agent.update(buffer.sample(BATCH, rng, agent.device), beta=0.05)
@@ -82,6 +82,11 @@ def ours_update_ms(updates: int) -> float:
     for _ in range(updates):
         agent.update(buffer.sample(BATCH, rng, agent.device), beta=0.05)
     return (time.perf_counter() - start) / updates * 1e3
+
+
+def ours_bf16_update_ms(updates: int) -> float:
+    """`ours_update_ms` with `--sac.hidden-dtype bfloat16`."""
+    return ours_update_ms(updates, SACConfig(hidden_dtype="bfloat16"))
 
 
 def sb3_model(env: object) -> object:
@@ -148,13 +153,16 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=200)
     parser.add_argument("--loop-steps", type=int, default=1000)
     parser.add_argument("--processes", type=int, default=3, help="fresh processes timing the update")
+    parser.add_argument("--bfloat16", action="store_true", help="also time --sac.hidden-dtype bfloat16")
     args = parser.parse_args()
     torch.set_num_threads(2)
     gflops = matmul_gflops()
-    ours, sb3 = [], []
+    ours, sb3, bf16 = [], [], []
     for _ in range(args.processes):
         ours.append(in_fresh_process(ours_update_ms, args.updates))
         sb3.append(in_fresh_process(sb3_update_ms, args.updates))
+        if args.bfloat16:
+            bf16.append(in_fresh_process(ours_bf16_update_ms, args.updates))
     retain_freed_memory()
     loop_ours, loop_sb3 = ours_loop_steps_per_s(args.loop_steps), sb3_loop_steps_per_s(args.loop_steps)
     needed, plain = update_gflop(False), update_gflop(True)
@@ -165,6 +173,9 @@ def main() -> None:
         floor_ms = gflop / gflops * 1e3
         ratio = statistics.median(ours) / floor_ms
         print(f"| arithmetic floor ({name}, {gflop:.2f} GFLOP), ms | {floor_ms:.1f} | | ours {ratio:.2f}x |")
+    if bf16:
+        ratio = statistics.median(bf16) / (plain / gflops * 1e3)
+        print(f"| SAC update, bfloat16 hidden layers, ms | {spread(bf16)} | | {ratio:.2f}x the plain floor |")
     faster = statistics.median(sb3) / statistics.median(ours)
     print(f"| SAC update, ms, median of {args.processes} | {spread(ours)} | {spread(sb3)} | {faster:.2f}x |")
     print(f"| training loop, env steps/s | {loop_ours:.1f} | {loop_sb3:.1f} | {loop_ours / loop_sb3:.2f}x |")

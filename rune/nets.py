@@ -39,6 +39,7 @@ class StackedMLP(nn.Module):
         generator: torch.Generator,
         activation: str = "relu",
         init: Init = "linear",
+        hidden_dtype: torch.dtype = torch.float32,
     ) -> None:
         super().__init__()
         if init not in INITS:
@@ -59,6 +60,7 @@ class StackedMLP(nn.Module):
             self.biases.append(nn.Parameter(bias))
         self.n = n
         self.activation = activation
+        self.hidden_dtype = hidden_dtype
 
     def _act(self, x: torch.Tensor) -> torch.Tensor:
         # In place: the layer's fresh output is not needed by its own backward, only the activation's.
@@ -67,12 +69,22 @@ class StackedMLP(nn.Module):
         return x.relu_()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Apply every member: `(n, B, in)` or shared `(B, in)` to `(n, B, out)`."""
+        """Apply every member: `(n, B, in)` or shared `(B, in)` to `(n, B, out)`, float32.
+
+        With a `hidden_dtype` of bfloat16 every layer but the last multiplies in bfloat16 (weights
+        stay float32, cast on the way; activations and their gradients are bfloat16), and the last
+        layer takes its input back to float32, so outputs keep float32's resolution.
+        """
         if x.dim() == 2:
             x = x.expand(self.n, *x.shape)  # a view: every member reads the same rows
         last = len(self.weights) - 1
+        low = self.hidden_dtype != torch.float32
         for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
-            x = torch.baddbmm(bias, x, weight)
+            if low and i < last:
+                dtype = self.hidden_dtype
+                x = torch.baddbmm(bias.to(dtype), x.to(dtype), weight.to(dtype))
+            else:
+                x = torch.baddbmm(bias, x.float(), weight)
             if i < last:
                 x = self._act(x)
         return x

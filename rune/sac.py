@@ -81,6 +81,10 @@ class SACConfig:
     """Upper bound of the actor's log standard deviation."""
     adam_betas: tuple[float, float] = (0.9, 0.999)
     """Adam's (beta1, beta2) for all three optimisers."""
+    hidden_dtype: Literal["float32", "bfloat16"] = "float32"
+    """Precision of the hidden layers' matrix products: `bfloat16` runs them on a CPU's bfloat16
+    units (AMX, AVX512-BF16) several times faster, weights and outputs staying float32; where the
+    CPU has no such units it is slower. Not yet checked for learning over seeds (BENCHMARKS.md)."""
 
     def __post_init__(self) -> None:
         if self.profile not in SAC_PROFILES:
@@ -232,7 +236,17 @@ class SAC:
 
     def _new_critic(self, generator: torch.Generator) -> StackedMLP:
         hidden, layers, _ = self.config.sizes
-        net = StackedMLP(2, self.obs_dim + self.act_dim, hidden, 1, layers, generator, init="orthogonal")
+        dtype = getattr(torch, self.config.hidden_dtype)
+        net = StackedMLP(
+            2,
+            self.obs_dim + self.act_dim,
+            hidden,
+            1,
+            layers,
+            generator,
+            init="orthogonal",
+            hidden_dtype=dtype,
+        )
         return net.to(self.device)
 
     def _adam(self, params: object, lr: float) -> torch.optim.Adam:

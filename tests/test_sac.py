@@ -132,3 +132,17 @@ def test_profiles_name_the_sizes_and_explicit_sizes_override_them() -> None:
     assert len(agent.actor.net.weights) == SAC_PROFILES["cpu"][1] + 1
     with pytest.raises(ValueError, match="unknown SAC profile 'gpu'"):
         SACConfig(profile="gpu")  # type: ignore[arg-type]
+
+
+def test_bfloat16_hidden_layers_keep_float32_outputs_close_to_float32_and_still_learn() -> None:
+    exact, low = _agent(), _agent(config=dataclasses.replace(SMALL, hidden_dtype="bfloat16"))
+    batch = _batch(0)
+    inputs = torch.cat([batch.obs, batch.act], -1)
+    q_exact, q_low = exact.critic(inputs), low.critic(inputs)
+    assert q_low.dtype == torch.float32
+    assert torch.allclose(q_low, q_exact, rtol=0.05, atol=0.05 * q_exact.abs().mean().item())
+    before = [p.detach().clone() for p in low.critic.parameters()]
+    losses = [low.update(batch)[0].critic_loss for _ in range(50)]
+    assert all(p.dtype == torch.float32 for p in low.critic.parameters())
+    assert not all(torch.equal(a, b) for a, b in zip(before, low.critic.parameters(), strict=True))
+    assert losses[-1] < losses[0]
