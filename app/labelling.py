@@ -37,6 +37,32 @@ CONTINUE_LABEL = "Continue labelling"
 NAME_KEY = "rune-annotator"
 """localStorage key that remembers the name typed in this browser."""
 
+LINK_LABELS_JS = """
+(() => {
+  const link = () => {
+    for (const label of document.querySelectorAll("label[for]")) {
+      if (document.getElementById(label.htmlFor)) continue;
+      const input = label.closest(".mantine-Flex-root")?.querySelector("input, textarea");
+      if (input && input.id) label.htmlFor = input.id;
+    }
+  };
+  link();
+  new MutationObserver(link).observe(document.body, { childList: true, subtree: true });
+})();
+"""
+"""Point each text input's `<label for>` at the input. viser's text inputs render a `<label
+for=UUID>` beside an input whose id is another (Mantine's own), so neither a screen reader nor a
+click on the label finds the input; this script (static, no data in it) links them as the page
+changes."""
+
+
+def link_labels_to_inputs(client: viser.ClientHandle) -> None:
+    """Run `LINK_LABELS_JS` in the tab (viser has no public call for page scripts; its Plotly setup
+    uses this message)."""
+    from viser import _messages
+
+    client.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=LINK_LABELS_JS))
+
 
 class LabellingView:
     """A tab's labelling widgets, drawing its session."""
@@ -67,6 +93,7 @@ class LabellingView:
         self._status = gui.add_markdown("")
         self._clip = gui.add_html(notice_html("Type your name below and press Start labelling."))
         self._name = gui.add_text("Your name", "", hint="Recorded with every label you give")
+        link_labels_to_inputs(self.client)
         self._start = gui.add_button("Start labelling", color="green")
         self._start.on_click(lambda _: self._on_start())
         self._choices = [

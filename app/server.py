@@ -63,7 +63,7 @@ log = logging.getLogger(__name__)
 TICK_SECONDS = 0.5
 """How often the monitor reads the run and refreshes the tabs."""
 
-MAIN_WIDTH, SIDE_WIDTH = 780, 480
+MAIN_WIDTH, SIDE_WIDTH = 860, 330
 """Pixel widths of the labelling panel (docked left) and the progress panel (docked right)."""
 
 TAB_HOLDER = "tab-"

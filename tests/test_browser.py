@@ -135,12 +135,23 @@ def test_the_page_connects_and_shows_a_large_clip(ada: Any, tmp_path: Path) -> N
     for name in ("Left is better", "Right is better", "Equally good", "Can't tell"):
         assert page.get_by_role("button", name=name, exact=True).is_enabled()
     width = page.evaluate("document.querySelector('.rune-pair video').getBoundingClientRect().width")
-    assert width >= 640
+    assert width >= 800  # each segment of the pair at least 400 px wide in a 1280x800 window
     page.wait_for_function("document.querySelector('.rune-pair video').readyState >= 3", timeout=10_000)
     page.wait_for_timeout(500)
     shot = tmp_path / "labelling.png"
     page.screenshot(path=str(shot))
     shutil.copy(shot, SCREENSHOT_COPY)
+
+
+def test_the_name_prompt_is_found_by_its_label(browser: Any, served: tuple[App, FakeLauncher]) -> None:
+    page = open_tab(browser, served[0].url, None)
+    try:
+        page.get_by_label("Your name").fill("Grace Hopper")
+        assert page.locator(NAME_INPUT).input_value() == "Grace Hopper"
+        page.get_by_text("Your name", exact=True).click()  # the label focuses its input
+        assert page.evaluate("document.activeElement.value") == "Grace Hopper"
+    finally:
+        page.context.close()
 
 
 def test_labels_by_click_and_by_hotkey_are_stored_with_the_name(
