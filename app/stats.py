@@ -194,6 +194,8 @@ class SnapshotReader:
         self._returns: dict[int, float] = {}
         self._last_event = 0
         self._phase: str | None = None
+        self._phase_since = ""
+        """When the latest phase began (ISO 8601), so the step rate is measured within it."""
 
     def _true_return(self, segment_id: int) -> float:
         if segment_id not in self._returns:
@@ -204,6 +206,7 @@ class SnapshotReader:
         events = self.store.events(self.run_id, "phase", after=self._last_event)
         if events:
             self._last_event, self._phase = events[-1].id, events[-1].message
+            self._phase_since = events[-1].created_at
         return self._phase
 
     def read(self) -> RunSnapshot:
@@ -220,12 +223,18 @@ class SnapshotReader:
         session = self.store.last_session(self.run_id)
         session_answered = sum(item.query.session == session for item in labelled)
         waiting = 0 if session is None else self.store.pending_count(self.run_id, session)
+        phase = self._latest_phase()
+        # Phases step at very different rates (random seed steps run many times faster than
+        # learning), so the rate is measured within the current phase, and none is given during
+        # the seed steps, which would promise the next pairs far too soon.
+        in_phase = [p for p in step_points if p.created_at >= self._phase_since]
+        rate = None if phase in (None, "collecting") else steps_per_second(in_phase)
         return RunSnapshot(
             run_id=self.run_id,
             exists=True,
             status=run.status,
             last_error=run.last_error,
-            phase=self._latest_phase(),
+            phase=phase,
             env_step=env_step,
             total_steps=schedule.steps,
             labels_used=labels_used,
@@ -234,9 +243,7 @@ class SnapshotReader:
             session=session,
             session_answered=session_answered,
             session_waiting=waiting,
-            next_pairs=next_pairs_text(
-                schedule, env_step, session, labels_used, steps_per_second(step_points), waiting
-            ),
+            next_pairs=next_pairs_text(schedule, env_step, session, labels_used, rate, waiting),
             success=success,
             returns=Curve.of(self.store.metrics(self.run_id, RETURN_METRIC)),
             reward_accuracy=Curve.of(self.store.metrics(self.run_id, REWARD_ACCURACY_METRIC)),

@@ -33,6 +33,7 @@ from app.stats import (
     steps_per_second,
 )
 from app.trainer_process import SpawnedTrainer, config_from_stored, describe_exit
+from rune import metrics
 from rune.config import TeacherConfig, TrainConfig
 from rune.envs import MetaWorldEnv
 from rune.rundir import Schedule
@@ -205,6 +206,25 @@ def test_snapshot_reads_phase_steps_labels_curves_and_agreement(
     )
     assert snapshot.agreement["ada"].decided <= 1
     assert "with other labellers" in snapshot.next_pairs
+
+
+def test_the_wait_is_estimated_from_the_current_phase_only(tmp_path: Path) -> None:
+    config = TrainConfig(task=TASK, run_dir=tmp_path / "run", seed_steps=1000, unsup_steps=4000)
+    with Store.open(tmp_path / "run") as store:
+        store.create_run("run", json.loads(json.dumps(dataclasses.asdict(config), default=str)))
+        reader = SnapshotReader(store, "run")
+
+        def episode_ends(steps: tuple[int, ...], seconds_apart: float) -> None:
+            for step in steps:
+                store.add_metrics("run", step, {metrics.TRAIN_RETURN: 0.0})
+                time.sleep(seconds_apart)
+
+        store.add_event("run", "phase", "collecting")
+        episode_ends((500, 1000), 0.01)  # random steps: fast, and no guide to what follows
+        assert "(about" not in reader.read().next_pairs
+        store.add_event("run", "phase", "pre-training")
+        episode_ends((1500, 2000), 1.0)  # 500 steps a second
+        assert "after about 3,000 more environment steps (about 10 s)" in reader.read().next_pairs
 
 
 def test_agreement_and_disagreement_appear_only_after_a_choice(
