@@ -12,14 +12,16 @@ evaluated every 2500 steps on 10 episodes:
 and this script summarises them side by side:
 
     .venv/bin/python bench/sac_profiles.py [--out experiments/sac-profiles] \\
-      [--step-ms paper=17.4 h256x2-b256=6.1 ...]
+      [--step-ms paper=17.0 h256x3-b256=10.7 h256x2-b256=8.6]
 
 Per profile: the final success rate in the results protocol (mean of the last 3 evaluations; mean
-± std over seeds), the env steps to each seed's first evaluation at >= 0.9, and the same in
-seconds. Wall time in a grid is shared with whatever else runs, so seconds are given twice: as the
-runs recorded them (`time/seconds`, two runs at a time on the two cores) and as steps times a
-profile's measured cost per loop step on an idle machine (`--step-ms`, from `bench/bench_loop.py`
-without its evaluations), which is what one run alone would take. The plot (`curves.png` in OUT)
+± std over seeds), the env steps to each seed's first evaluation at >= 0.9 and the same in
+seconds, and (since one evaluation of 10 episodes swings between 0 and 1 early on) the steps to
+the first three evaluations in a row that average 0.9. Wall time in a grid is shared with
+whatever else runs, so seconds are given twice: as the runs recorded them (`time/seconds`, two
+runs at a time on the two cores) and as steps times a profile's measured cost per loop step on
+an idle machine (`--step-ms`, from `bench/bench_loop.py` without its evaluations), which is what
+one run alone would take. The plot (`curves.png` in OUT)
 draws success against env steps and against those idle-machine seconds.
 """
 
@@ -37,9 +39,14 @@ SOLVED = 0.9
 """The success rate an evaluation must reach to count as solving the task."""
 
 
-def first_solved(success: dict[int, float]) -> int | None:
-    """Env step of the first evaluation at `SOLVED` or more, or None."""
-    return next((step for step in sorted(success) if success[step] >= SOLVED), None)
+def first_solved(success: dict[int, float], window: int = 1) -> int | None:
+    """Env step of the first evaluation at which the mean of the last `window` evaluations reaches
+    `SOLVED`, or None. `window` 1 is the first evaluation at 0.9; 3 asks that it held for three."""
+    steps = sorted(success)
+    for i in range(window - 1, len(steps)):
+        if sum(success[s] for s in steps[i - window + 1 : i + 1]) / window >= SOLVED:
+            return steps[i]
+    return None
 
 
 def mean_std(values: list[float]) -> str:
@@ -63,9 +70,10 @@ def main() -> None:
             runs[profile_dir.name] = found
     print(
         "| profile | ms per loop step (idle) | final success | first eval >= 0.9: steps per seed | "
-        "seconds per seed (idle) | seconds per seed (recorded) | seeds |"
+        "seconds per seed (idle) | seconds per seed (recorded) | 3 evals in a row average >= 0.9: "
+        "steps | seeds |"
     )
-    print("| --- | ---: | ---: | --- | --- | --- | ---: |")
+    print("| --- | ---: | ---: | --- | --- | --- | --- | ---: |")
     for profile, series in runs.items():
         finals = [f.success for s in series if (f := FinalResult.of(s)) is not None]
         solved = [first_solved(s.get(metrics.EVAL_SUCCESS, {})) for s in series]
@@ -74,13 +82,15 @@ def main() -> None:
             for s, step in zip(series, solved, strict=True)
         ]
         ms = step_ms.get(profile)
+        held = [first_solved(s.get(metrics.EVAL_SUCCESS, {}), window=3) for s in series]
         steps_text = ", ".join("not reached" if s is None else f"{s / 1000:g}k" for s in solved)
+        held_text = ", ".join("not reached" if s is None else f"{s / 1000:g}k" for s in held)
         idle = ", ".join("-" if s is None or ms is None else f"{s * ms / 1e3:.0f}" for s in solved)
         rec = ", ".join("-" if r is None else f"{r:.0f}" for r in recorded)
         last = max(max(s.get(metrics.EVAL_SUCCESS, {0: 0})) for s in series)
         cost = "-" if ms is None else f"{ms:.1f}"
         print(
-            f"| {profile} | {cost} | {mean_std(finals)} | {steps_text} | {idle} | {rec} | "
+            f"| {profile} | {cost} | {mean_std(finals)} | {steps_text} | {idle} | {rec} | {held_text} | "
             f"{len(finals)}/{len(series)} (to {last // 1000}k steps) |"
         )
     plot(runs, step_ms, args.out / "curves.png")

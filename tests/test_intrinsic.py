@@ -99,6 +99,17 @@ def test_knn_distance_matches_a_loop_over_points(exclude_self: bool) -> None:
         np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12)
 
 
+def test_knn_distance_in_float32_matches_exact_float64_with_duplicate_states() -> None:
+    g = torch.Generator().manual_seed(1)
+    reference = torch.randn(600, 39, generator=g) * 2
+    reference[300:310] = reference[:10]  # repeated states, as a reset's first observation is
+    x = reference[:64]
+    exact = torch.cdist(x.double(), reference.double(), compute_mode="donot_use_mm_for_euclid_dist")
+    expected = exact.topk(6, dim=1, largest=False).values[:, 5]
+    got = knn_distance(x, reference, k=5, exclude_self=True, chunk_size=256)
+    np.testing.assert_allclose(got.double().numpy(), expected.numpy(), rtol=1e-4, atol=5e-3)
+
+
 def test_knn_distance_needs_enough_neighbours() -> None:
     with pytest.raises(ValueError, match="k=5"):
         knn_distance(torch.zeros(5, 2), torch.zeros(5, 2), k=5, exclude_self=True)
