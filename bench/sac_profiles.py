@@ -61,11 +61,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("experiments/sac-profiles"))
     parser.add_argument("--step-ms", nargs="*", default=[], help="PROFILE=MS: idle-machine ms per loop step")
+    parser.add_argument("--steps", type=int, default=50_000, help="env steps of a finished run")
     args = parser.parse_args()
     step_ms = {k: float(v) for k, v in (item.split("=") for item in args.step_ms)}
     runs: dict[str, list[dict[str, dict[int, float]]]] = {}
     for profile_dir in sorted(p for p in args.out.iterdir() if p.is_dir()):
         found = [read_metrics(path) for path in sorted(profile_dir.glob("*/*/metrics.csv"))]
+        found = [s for s in found if max(s.get(metrics.EVAL_SUCCESS, {0: 0})) >= args.steps]  # finished runs
         if found:
             runs[profile_dir.name] = found
     print(
@@ -87,11 +89,10 @@ def main() -> None:
         held_text = ", ".join("not reached" if s is None else f"{s / 1000:g}k" for s in held)
         idle = ", ".join("-" if s is None or ms is None else f"{s * ms / 1e3:.0f}" for s in solved)
         rec = ", ".join("-" if r is None else f"{r:.0f}" for r in recorded)
-        last = max(max(s.get(metrics.EVAL_SUCCESS, {0: 0})) for s in series)
         cost = "-" if ms is None else f"{ms:.1f}"
         print(
             f"| {profile} | {cost} | {mean_std(finals)} | {steps_text} | {idle} | {rec} | {held_text} | "
-            f"{len(finals)}/{len(series)} (to {last // 1000}k steps) |"
+            f"{len(finals)} |"
         )
     plot(runs, step_ms, args.out / "curves.png")
 

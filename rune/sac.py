@@ -30,8 +30,9 @@ SACProfile = Literal["paper", "cpu"]
 
 SAC_PROFILES: dict[str, tuple[int, int, int]] = {"paper": (256, 3, 512), "cpu": (256, 2, 256)}
 """(hidden units, hidden layers, batch size) of each profile: `paper` is the paper's SAC table for
-MetaWorld (sized for GPUs); `cpu` is the cheapest profile that learned door-close-v3 as fast in
-steps in the profile study (BENCHMARKS.md), so it learns faster in wall time on a CPU."""
+MetaWorld, the default everywhere; `cpu` costs half as much per step on two cores but, in the
+profile study (BENCHMARKS.md: door-close-v3 on the task reward, 3 seeds), learned so much more
+slowly per step that it was slower to success in wall time too. It is there for quick trials."""
 
 
 class SACSizes(NamedTuple):
@@ -54,7 +55,9 @@ class SACConfig:
     """
 
     profile: SACProfile = "paper"
-    """Network and batch sizes: `paper` (256x3, batch 512: the paper's) or `cpu` (256x2, batch 256)."""
+    """Network and batch sizes: `paper` (256x3, batch 512: the paper's, and the fastest to learn
+    door-close-v3 in wall time too) or `cpu` (256x2, batch 256: half the cost per step, for quick
+    trials)."""
     hidden: int = 0
     """Units per hidden layer of actor and critics (0: the profile's)."""
     n_hidden_layers: int = 0

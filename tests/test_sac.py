@@ -126,8 +126,8 @@ def test_profiles_name_the_sizes_and_explicit_sizes_override_them() -> None:
     assert SACConfig().sizes == (256, 3, 512)
     assert SACConfig(profile="cpu").sizes == SAC_PROFILES["cpu"]
     assert SACConfig(profile="cpu", hidden=64).sizes == (64, *SAC_PROFILES["cpu"][1:])
-    serve = tyro.cli(ServeConfig, args=["--sac.profile", "paper"]).train.sac
-    assert serve.sizes == SAC_PROFILES["paper"]
+    assert tyro.cli(ServeConfig, args=[]).train.sac.sizes == SAC_PROFILES["paper"]  # the study's choice
+    assert tyro.cli(ServeConfig, args=["--sac.profile", "cpu"]).train.sac.sizes == SAC_PROFILES["cpu"]
     agent = SAC(11, 3, SACConfig(profile="cpu", hidden=16), torch.device("cpu"), seed=0)
     assert len(agent.actor.net.weights) == SAC_PROFILES["cpu"][1] + 1
     with pytest.raises(ValueError, match="unknown SAC profile 'gpu'"):
