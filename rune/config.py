@@ -51,14 +51,12 @@ class TeacherConfig:
 
     def overrides(self) -> dict[str, float]:
         """The parameters set here, by the names `teachers.make_teacher` takes."""
-        values = {
-            "beta": self.beta,
-            "gamma": self.gamma,
-            "eps": self.eps,
-            "skip": self.skip,
-            "equal": self.equal,
-        }
+        values = {name: getattr(self, name) for name in TEACHER_OPTIONS}
         return {name: value for name, value in values.items() if value is not None}
+
+
+TEACHER_OPTIONS = tuple(field.name for field in dataclasses.fields(TeacherConfig) if field.name != "name")
+"""The scripted teacher's parameters: `beta`, `gamma`, `eps`, `skip`, `equal`."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,7 +73,7 @@ class TrainConfig:
     """Exploration bonus added to the learned reward (or `task-reward`: no learned reward at all)."""
     algo: Literal["sac", "ppo"] = "sac"
     """RL algorithm: `sac` (PEBBLE) or `ppo` (PrefPPO)."""
-    teacher: TeacherConfig = dataclasses.field(default_factory=lambda: TeacherConfig())
+    teacher: TeacherConfig = dataclasses.field(default_factory=TeacherConfig)
     """Who labels, and the scripted teacher's parameters."""
     feedback: int = 1000
     """Total label budget."""

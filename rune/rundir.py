@@ -18,7 +18,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from rune.config import TrainConfig
+from rune.config import TEACHER_OPTIONS, TrainConfig
 from rune.store import STORE_FILENAME, Store, StoreError
 
 LOCK = "trainer.lock"
@@ -155,9 +155,7 @@ def config_from_record(stored: Mapping[str, Any]) -> TrainConfig:
     """
     if isinstance(stored.get("teacher"), str):
         stored = dict(stored)
-        options = {
-            key: stored.pop(f"teacher_{key}", None) for key in ("beta", "gamma", "eps", "skip", "equal")
-        }
+        options = {key: stored.pop(f"teacher_{key}", None) for key in TEACHER_OPTIONS}
         stored["teacher"] = {"name": stored["teacher"], **options}
     config: TrainConfig = _rebuild(TrainConfig(), stored)
     return config

@@ -85,9 +85,10 @@ class SACConfig:
     adam_betas: tuple[float, float] = (0.9, 0.999)
     """Adam's (beta1, beta2) for all three optimisers."""
     hidden_dtype: Literal["float32", "bfloat16"] = "float32"
-    """Precision of the hidden layers' matrix products: `bfloat16` runs them on a CPU's bfloat16
-    units (AMX, AVX512-BF16) several times faster, weights and outputs staying float32; where the
-    CPU has no such units it is slower. Not yet checked for learning over seeds (BENCHMARKS.md)."""
+    """Precision of the critics' hidden-layer matrix products (most of an update's arithmetic; the
+    actor stays float32): `bfloat16` runs them on a CPU's bfloat16 units (AMX, AVX512-BF16)
+    several times faster, weights and outputs staying float32; where the CPU has no such units it
+    is slower. Not yet checked for learning over enough seeds (BENCHMARKS.md)."""
 
     def __post_init__(self) -> None:
         if self.profile not in SAC_PROFILES:
@@ -142,20 +143,27 @@ class ActorStats:
     """Mean of -log pi over the batch."""
 
 
+def sac_mlp(
+    n: int,
+    in_dim: int,
+    out_dim: int,
+    config: SACConfig,
+    generator: torch.Generator,
+    low_precision: bool = False,
+) -> StackedMLP:
+    """`n` stacked networks of the config's sizes, started as pytorch_sac's; with `low_precision`,
+    their hidden layers multiply in `config.hidden_dtype` (the critics do; the actor stays float32)."""
+    hidden, layers, _ = config.sizes
+    dtype = getattr(torch, config.hidden_dtype) if low_precision else torch.float32
+    return StackedMLP(n, in_dim, hidden, out_dim, layers, generator, init="orthogonal", hidden_dtype=dtype)
+
+
 class Actor(nn.Module):
     """Tanh-squashed diagonal Gaussian policy."""
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig, generator: torch.Generator) -> None:
         super().__init__()
-        self.net = StackedMLP(
-            1,
-            obs_dim,
-            config.sizes.hidden,
-            2 * act_dim,
-            config.sizes.n_hidden_layers,
-            generator,
-            init="orthogonal",
-        )
+        self.net = sac_mlp(1, obs_dim, 2 * act_dim, config, generator)
         self.log_std_min = config.log_std_min
         self.log_std_max = config.log_std_max
 
@@ -238,18 +246,7 @@ class SAC:
         self.critic_updates = 0
 
     def _new_critic(self, generator: torch.Generator) -> StackedMLP:
-        hidden, layers, _ = self.config.sizes
-        dtype = getattr(torch, self.config.hidden_dtype)
-        net = StackedMLP(
-            2,
-            self.obs_dim + self.act_dim,
-            hidden,
-            1,
-            layers,
-            generator,
-            init="orthogonal",
-            hidden_dtype=dtype,
-        )
+        net = sac_mlp(2, self.obs_dim + self.act_dim, 1, self.config, generator, low_precision=True)
         return net.to(self.device)
 
     def _adam(self, params: object, lr: float) -> torch.optim.Adam:

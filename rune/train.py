@@ -315,7 +315,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.ensemble.load_state_dict(state["ensemble"])
         self.state_entropy.load_state_dict(state["state_entropy"])
         self.rng.bit_generator.state = state["rng"]
-        if "intrinsic" in state:  # PrefPPO's checkpoints before 0.2 kept none: its bonuses keep no state
+        if "intrinsic" in state:  # PrefPPO checkpoints from before the shared loop have none (stateless)
             self.intrinsic.load_state_dict(state["intrinsic"])
         # Queries asked after the checkpoint are in the store: wait for them, never ask again.
         last = self.store.last_session(self.run_id)
