@@ -18,8 +18,16 @@ from collections.abc import Callable
 
 from app.messages import ProblemLog
 from app.runs import ActiveRun
-from rune.render import MIME_TYPES, ClipCache, SegmentRenderer, clip_format, render_pair_clip
+from rune.render import (
+    MIME_TYPES,
+    ClipCache,
+    SegmentRenderer,
+    clip_format,
+    render_pair_clip,
+    render_segment_clip,
+)
 from rune.store import Store, StoreError
+from rune.train import EVAL_CLIP_EVENT
 from rune.types import Query
 
 log = logging.getLogger(__name__)
@@ -31,13 +39,40 @@ CLIP_DIR = "clips"
 """The clip cache's folder inside a run directory."""
 
 
+EVAL_STRIDE = 5
+"""An evaluation episode is shown every this many steps: 500 steps become 100 frames, a 5 s clip at
+5x speed that costs a pair's render time, not five."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalClip:
+    """The latest evaluation episode of the deterministic policy, rendered."""
+
+    segment_id: int
+    """Its segment in the store."""
+    env_step: int
+    """The env step of the evaluation."""
+    solved: bool
+    """Whether the episode solved the task."""
+    clip: bytes
+    """The clip (MP4, or GIF as the fallback)."""
+
+
+def parse_eval_event(message: str) -> tuple[int, int, bool] | None:
+    """`"<segment id> <env step> solved|not solved"` -> (segment id, env step, solved); None if malformed."""
+    parts = message.split(" ", 2)
+    if len(parts) != 3 or not parts[0].isdigit() or not parts[1].isdigit():
+        return None
+    return int(parts[0]), int(parts[1]), parts[2] == "solved"
+
+
 class OpenQueries:
     """A run's unanswered queries that may still be shown, in claim order (session, score, id).
 
     Queries are found by id: ids count up from 1 and queries are never deleted, so probing the
     id after the last one seen finds the new ones with the store's public reads. A pending query
-    of a closed session is dropped (its clip would never be shown), and so is one of a session
-    older than the latest: the trainer closes a session before it opens the next.
+    of a closed session is dropped: its clip would never be shown. (The `continuous` schedule
+    keeps several sessions open at once, as batches of one queue.)
     """
 
     def __init__(self, store: Store, run_id: str) -> None:
@@ -56,12 +91,9 @@ class OpenQueries:
             self._next_id += 1
             if query.run_id == self.run_id and query.status != "answered":
                 self._open[query.id] = query
-        latest = self.store.last_session(self.run_id)
         for query_id in list(self._open):
             query = self.store.get_query(query_id)
-            stale = query.status == "pending" and (
-                (latest is not None and query.session < latest) or self._is_closed(query.session)
-            )
+            stale = query.status == "pending" and self._is_closed(query.session)
             if query.status == "answered" or stale:
                 del self._open[query_id]
             else:
@@ -95,11 +127,12 @@ class ClipTarget:
     """Where its clips go."""
 
 
-RENDER_THREADS = 2
-"""Render threads per task. The software rasteriser renders in the calling thread, so two threads
-put the frames of a pair on two cores while ffmpeg encodes the finished ones: the first pair of a
-session is ready in about the time of one segment. The trainer waits for labels meanwhile, so the
-cores are free."""
+RENDER_THREADS = 1
+"""Render threads per task. The software rasteriser renders in the calling thread, so each thread
+takes a core while ffmpeg encodes the finished frames. `rune serve` renders on one thread and
+trains on one (its `--threads 1`): on two cores the trainer and the clips each keep a core while
+a person labels, rather than contending for both (`--render-threads 2` halves a pair's latency
+where the trainer waits for labels anyway, as in `--schedule sessions`)."""
 
 
 class ClipWorker:
@@ -107,7 +140,8 @@ class ClipWorker:
 
     A dispatcher thread picks the next query and has `render_pair_clip` render its two segments
     over the task's render threads while ffmpeg encodes the finished frames; it stores the clip and
-    then runs `on_ready(query_id)`.
+    then runs `on_ready(query_id)`. With no pair to render, it renders the run's latest evaluation
+    episode (`eval_clip`), so people see what the policy does now.
     """
 
     def __init__(
@@ -136,6 +170,8 @@ class ClipWorker:
         self._target: ClipTarget | None = None
         self._feed: OpenQueries | None = None
         self._failed: dict[int, str] = {}
+        self._eval: EvalClip | None = None
+        self._eval_seen: tuple[Store | None, int] = (None, 0)  # (store, the last evaluation event read)
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stopping = threading.Event()
@@ -147,7 +183,7 @@ class ClipWorker:
         if run is not None:
             target = ClipTarget(run.store, run.run_id, run.config.task, ClipCache(run.run_dir / CLIP_DIR))
         with self._lock:
-            self._target, self._failed = target, {}
+            self._target, self._failed, self._eval = target, {}, None
         self.wake()
 
     def start(self) -> None:
@@ -170,6 +206,10 @@ class ClipWorker:
         target = self._target
         return None if target is None else target.cache.get(query_id)
 
+    def eval_clip(self) -> EvalClip | None:
+        """The followed run's latest evaluation episode, rendered (None before the first)."""
+        return self._eval
+
     def failure(self, query_id: int) -> str | None:
         """Why the query's clip could not be rendered (that pair, or every pair), or None."""
         return self._failed.get(query_id) or self.broken
@@ -186,12 +226,9 @@ class ClipWorker:
                     # only its own frames, not the renderers' start-up too.
                     renderers[target.task] = self._open(stack, target.task)
                 renderer = None if target is None else renderers[target.task]
-                job = None if target is None or renderer is None else self._next_job(target)
-                if target is None or renderer is None or job is None:
+                if target is None or renderer is None or not self._work(target, renderer):
                     self._wake.wait(POLL_SECONDS)
                     self._wake.clear()
-                    continue
-                self._render(target, job, renderer)
 
     def _open(self, stack: contextlib.ExitStack, task: str) -> SegmentRenderer | None:
         """The task's renderer with all its threads up, or None (no GL here: every pair says why)."""
@@ -223,6 +260,41 @@ class ClipWorker:
         if self._feed is None or self._feed.store is not target.store or self._feed.run_id != target.run_id:
             self._feed = OpenQueries(target.store, target.run_id)
         return self._feed
+
+    def _work(self, target: ClipTarget, renderer: SegmentRenderer) -> bool:
+        """Render the next pair, or else a new evaluation episode; whether there was anything."""
+        job = self._next_job(target)
+        if job is not None:
+            self._render(target, job, renderer)
+            return True
+        return self._render_eval(target, renderer)
+
+    def _render_eval(self, target: ClipTarget, renderer: SegmentRenderer) -> bool:
+        """Render the run's newest evaluation episode if it is new; whether there was one."""
+        store, after = self._eval_seen
+        if store is not target.store:
+            after = 0
+        try:
+            events = target.store.events(target.run_id, EVAL_CLIP_EVENT, after=after)
+        except StoreError as error:
+            self._problems.report(f"the clip worker cannot read the store: {error}")
+            return False
+        if not events:
+            return False
+        self._eval_seen = (target.store, events[-1].id)
+        parsed = parse_eval_event(events[-1].message)
+        if parsed is None:
+            return False
+        segment_id, env_step, solved = parsed
+        try:
+            segment = target.store.get_segment(segment_id)
+            clip = render_segment_clip(renderer, segment, stride=EVAL_STRIDE, fps=self.fps)
+        except Exception:  # the pairs matter more: a failed evaluation clip is only logged
+            log.exception("cannot render the evaluation episode (segment %d)", segment_id)
+            return True
+        if self._target is target:
+            self._eval = EvalClip(segment_id, env_step, solved, clip)
+        return True
 
     def _render(self, target: ClipTarget, query: Query, renderer: SegmentRenderer) -> None:
         try:
@@ -264,6 +336,23 @@ def clip_html(query_id: int, clip: bytes, speed: float, nonce: int) -> str:
         f'<div class="rune-pair" data-query-id="{query_id}" data-nonce="{nonce}">{media}'
         f'<div style="{note_style}">{speed_note}</div></div>'
     )
+
+
+def eval_clip_html(clip: EvalClip) -> str:
+    """The latest evaluation episode as a looping, muted `<video>` (or GIF) with a caption."""
+    fmt = clip_format(clip.clip) or "mp4"
+    source = f"data:{MIME_TYPES[fmt]};base64,{base64.b64encode(clip.clip).decode('ascii')}"
+    style = "width:100%;display:block;border-radius:6px;background:#111"
+    if fmt == "gif":
+        media = f'<img class="rune-eval" src="{source}" alt="the latest evaluation" style="{style}">'
+    else:
+        attributes = "autoplay loop muted playsinline"
+        media = f'<video class="rune-eval" src="{source}" {attributes} style="{style}"></video>'
+    outcome = "solved the task" if clip.solved else "did not solve the task"
+    note = f"evaluation at step {clip.env_step:,}: {outcome} (shown at {EVAL_STRIDE}x)"
+    note_style = "color:#868e96;font-size:0.85em;margin-top:2px"
+    caption = f'<div style="{note_style}">{html.escape(note)}</div>'
+    return f'<div data-segment-id="{clip.segment_id}">{media}{caption}</div>'
 
 
 def notice_html(text: str, query_id: int | None = None) -> str:

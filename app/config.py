@@ -10,16 +10,20 @@ import tyro
 from rune.config import TeacherConfig, TrainConfig
 
 SITTING_RUN = TrainConfig(
-    feedback=500,
+    schedule="continuous",
+    feedback=200,
     teacher=TeacherConfig("human"),
     steps=30_000,
     unsup_steps=4000,
-    session_interval=2500,
     eval_every=2500,
     checkpoint_every=2500,
+    threads=1,
+    show_eval=True,
 )
-"""`rune serve`'s default run: one person can label it in a sitting on a laptop's CPU (ten sessions
-of 50 pairs, a couple of minutes of training apart) and see the success rate rise."""
+"""`rune serve`'s default run, sized for one person in one sitting on a laptop's two cores: pairs
+from the end of the 1k random seed steps, kept ready ahead of the person, 200 labels paced over
+the first three quarters of 30k steps, the reward model retrained every 10 labels; the trainer on
+one core, the clips on the other; each evaluation's first episode kept for the page to show."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,12 +38,15 @@ class ServeConfig:
     train: Annotated[TrainConfig, tyro.conf.arg(name="", prefix_name=False)] = dataclasses.field(
         default_factory=lambda: SITTING_RUN
     )
-    """The run the app trains (default: door-close-v3, RUNE, 500 labels over 30k steps, people as
-    the teacher; `--steps 500000 --unsup-steps 9000 --session-interval 10000` is the paper's length)."""
+    """The run the app trains (default: door-close-v3, RUNE, 200 labels over 30k steps on the
+    continuous schedule, people as the teacher; `--schedule sessions --feedback 1000 --steps 500000
+    --unsup-steps 9000` is the paper's run)."""
     lease_seconds: float = 300.0
     """A shown pair returns to the queue this long after the tab's last click or key press."""
     prerender: int = 3
     """Upcoming pairs kept rendered ahead of the labellers."""
+    render_threads: int = 1
+    """Threads rendering clips (each takes a core while it renders; the trainer has `--threads`)."""
     clip_width: int = 320
     """Width of one segment in the clip, in pixels (the pair is twice as wide)."""
     clip_height: int = 320

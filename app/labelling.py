@@ -217,7 +217,10 @@ class LabellingView:
         parts = []
         if session.current is not None:
             parts.append(f"Pair #{session.current.id}")
-        if same_run and snapshot.session is not None and snapshot.session_waiting:
+        continuous = snapshot.schedule is not None and snapshot.schedule.continuous
+        if same_run and continuous:
+            parts.append(f"{snapshot.session_waiting} pairs in the queue")
+        elif same_run and snapshot.session is not None and snapshot.session_waiting:
             parts.append(f"{snapshot.session_waiting} unanswered in feedback session {snapshot.session}")
         if session.annotator is not None:
             parts.append(f"{plain(session.annotator)}: {session.labelled} labels")

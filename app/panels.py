@@ -9,9 +9,10 @@ import numpy as np
 import viser
 import viser.uplot
 
+from app.clips import EvalClip, eval_clip_html
 from app.messages import plain
 from app.runs import METHODS, FormError, new_run_config
-from app.stats import Curve, RunSnapshot, percent
+from app.stats import Curve, RunSnapshot, pace_text, percent
 from rune.store import StoreError
 
 if TYPE_CHECKING:
@@ -43,7 +44,13 @@ def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) ->
         f"**Environment steps:** {snapshot.env_step:,} / {snapshot.total_steps:,}",
         f"**Labels:** {snapshot.labels_used} / {snapshot.budget} in the run",
     ]
-    if snapshot.session is not None:
+    schedule = snapshot.schedule
+    if schedule is not None and schedule.continuous:
+        lines.append(
+            f"**Queue:** {snapshot.session_waiting} pairs ready; labels paced over the run, "
+            f"{pace_text(schedule, snapshot.env_step)}"
+        )
+    elif snapshot.session is not None:
         lines.append(
             f"**Feedback session {snapshot.session}:** {snapshot.session_answered} answered, "
             f"{snapshot.session_waiting} waiting"
@@ -69,6 +76,9 @@ class ProgressView:
         self._summary = gui.add_markdown("")
         self._budget = gui.add_progress_bar(0.0, color="teal")
         self._next = gui.add_markdown("")
+        self._robot_title = gui.add_markdown("**What the robot does now**", visible=False)
+        self._robot = gui.add_html("", visible=False)
+        self._robot_shown: int | None = None
         self._plots = {
             "success": _plot(gui, "Success rate (evaluation)", "success", "#2f9e44", (0.0, 1.0)),
             "returns": _plot(gui, "Return (evaluation)", "return", "#1971c2", None),
@@ -76,8 +86,15 @@ class ProgressView:
         }
         self._lengths = dict.fromkeys(self._plots, 0)
 
-    def render(self, snapshot: RunSnapshot, annotator: str | None, labelled: int) -> None:
-        """Show `snapshot`; plots are sent again only when they have new points."""
+    def render(
+        self, snapshot: RunSnapshot, annotator: str | None, labelled: int, robot: EvalClip | None = None
+    ) -> None:
+        """Show `snapshot` and the latest evaluation episode; plots and the clip are sent again
+        only when they change."""
+        if robot is not None and robot.segment_id != self._robot_shown:
+            self._robot_shown = robot.segment_id
+            self._robot.content = eval_clip_html(robot)
+            self._robot_title.visible = self._robot.visible = True
         self._summary.content = summary_text(snapshot, annotator, labelled)
         budget = 100.0 * snapshot.labels_used / snapshot.budget if snapshot.budget else 0.0
         self._budget.value = budget  # type: ignore[misc]  # viser's setter is typed wider than its getter

@@ -38,7 +38,7 @@ from app.access import (
     exposure_warning,
     start_viser,
 )
-from app.clips import ClipWorker
+from app.clips import ClipWorker, EvalClip
 from app.config import ServeConfig
 from app.labelling import LabellingView
 from app.messages import ProblemLog, plain
@@ -97,10 +97,10 @@ class Tab:
     controls: ControlsView | None
     """The Run tab of the side panel; None in a labeller's tab, which has no Run tab at all."""
 
-    def refresh(self, snapshot: RunSnapshot, trainer: TrainerStatus) -> None:
-        """Bring every view up to date."""
+    def refresh(self, snapshot: RunSnapshot, trainer: TrainerStatus, robot: EvalClip | None = None) -> None:
+        """Bring every view up to date (`robot`: the latest evaluation episode, rendered)."""
         self.labelling.refresh(snapshot)
-        self.progress.render(snapshot, self.labelling.annotator, self.labelling.labelled)
+        self.progress.render(snapshot, self.labelling.annotator, self.labelling.labelled, robot)
         if self.controls is not None:
             self.controls.render(snapshot, trainer)
 
@@ -117,7 +117,12 @@ class App:
         self.problems = ProblemLog(log)
         """Store faults and the like, printed once each however often the threads meet them."""
         self.clips = ClipWorker(
-            config.clip_width, config.clip_height, config.prerender, self._clip_ready, problems=self.problems
+            config.clip_width,
+            config.clip_height,
+            config.prerender,
+            self._clip_ready,
+            threads=config.render_threads,
+            problems=self.problems,
         )
         self.server: viser.ViserServer | None = None
         self.snapshot = RunSnapshot(config.train.resolved_run_dir().name, exists=False)
@@ -326,7 +331,7 @@ class App:
         tab = Tab(holder, role, labelling, progress, controls)
         with self._lock:
             self._tabs[client.client_id] = tab
-        tab.refresh(self.snapshot, self.trainer_status())
+        tab.refresh(self.snapshot, self.trainer_status(), self.clips.eval_clip())
         # Reading localStorage waits for the browser's answer: not in this callback.
         threading.Thread(target=labelling.prefill_name, name="rune-prefill", daemon=True).start()
 
@@ -364,13 +369,13 @@ class App:
             self.problems.report(str(error))
             return
         self._watch_trainer(run)
-        trainer = self.trainer_status()
+        trainer, robot = self.trainer_status(), self.clips.eval_clip()
         connected = self.server.get_clients() if self.server is not None else {}
         with self._lock:
             tabs = [tab for client_id, tab in self._tabs.items() if client_id in connected]
         for tab in tabs:
             try:
-                tab.refresh(self.snapshot, trainer)
+                tab.refresh(self.snapshot, trainer, robot)
             except StoreError as error:
                 self.problems.report(str(error))
             except Exception as error:  # one tab's trouble must not stop the others' updates

@@ -14,7 +14,8 @@ from collections.abc import Callable, Iterable, Mapping
 import numpy as np
 
 from rune import metrics
-from rune.rundir import Schedule, config_from_record
+from rune.rundir import config_from_record
+from rune.schedule import Schedule
 from rune.store import LabelledQuery, Metric, Store, StoreError
 
 SUCCESS_METRIC = metrics.EVAL_SUCCESS
@@ -93,6 +94,8 @@ def next_pairs_text(
         steps_per_second: The recent env-step rate, if known (adds a time estimate).
         waiting: The latest session's queries still unanswered (held by other labellers).
     """
+    if schedule.continuous:
+        return _next_continuous(schedule, env_step, labels_used, steps_per_second, waiting)
     if waiting:
         pairs = "pair is" if waiting == 1 else "pairs are"
         return f"The last {waiting} {pairs} with other labellers; training goes on once they are answered."
@@ -108,6 +111,38 @@ def next_pairs_text(
     if steps_per_second:
         text += f" (about {_duration(remaining / steps_per_second)})"
     return text + "."
+
+
+def _next_continuous(
+    schedule: Schedule, env_step: int, labels_used: int, steps_per_second: float | None, waiting: int
+) -> str:
+    """`next_pairs_text` for the `continuous` schedule: the queue is empty only between top-ups,
+    with others' pairs in hand, or when the pace holds the next pair back."""
+    if labels_used >= schedule.budget:
+        return f"The label budget ({schedule.budget}) is spent: this run asks for no more pairs."
+    if waiting:
+        pairs = "pair is" if waiting == 1 else "pairs are"
+        return f"The last {waiting} {pairs} with other labellers; more come as the trainer goes on."
+    if env_step < schedule.first_query:
+        return "The first pairs come once the random seed steps are done."
+    due = schedule.step_for(labels_used)
+    if due is None or due >= schedule.steps:
+        return "This run asks for no more pairs: it ends before the next is due."
+    remaining = due - env_step
+    if remaining <= 0:
+        return "The next pairs are being chosen now."
+    text = (
+        f"The labels are paced over the run ({pace_text(schedule, env_step)}): the next pair comes after "
+        f"about {remaining:,} more environment steps"
+    )
+    if steps_per_second:
+        text += f" (about {_duration(remaining / steps_per_second)})"
+    return text + "."
+
+
+def pace_text(schedule: Schedule, env_step: int) -> str:
+    """`continuous`: how much of the budget is open now, as a phrase."""
+    return f"{schedule.allowance(env_step)} of {schedule.budget} open now"
 
 
 def steps_per_second(points: list[Metric]) -> float | None:
@@ -173,7 +208,10 @@ class RunSnapshot:
     session_answered: int = 0
     """Answered queries of that session."""
     session_waiting: int = 0
-    """Its queries still waiting for a label (pending or leased)."""
+    """Its queries still waiting for a label (pending or leased); in `continuous`, every open
+    query of the run."""
+    schedule: Schedule | None = None
+    """When the run asks for labels (None until the run exists)."""
     next_pairs: str = ""
     """When the next pairs come, as a sentence."""
     success: Curve = dataclasses.field(default_factory=lambda: Curve.of([]))
@@ -222,7 +260,10 @@ class SnapshotReader:
         labels_used = sum(item.label.choice != "skip" for item in labelled)
         session = self.store.last_session(self.run_id)
         session_answered = sum(item.query.session == session for item in labelled)
-        waiting = 0 if session is None else self.store.pending_count(self.run_id, session)
+        if schedule.continuous:  # every open batch is one queue
+            waiting = self.store.pending_count(self.run_id)
+        else:
+            waiting = 0 if session is None else self.store.pending_count(self.run_id, session)
         phase = self._latest_phase()
         # Phases step at very different rates (random seed steps run many times faster than
         # learning), so the rate is measured within the current phase, and none is given during
@@ -243,6 +284,7 @@ class SnapshotReader:
             session=session,
             session_answered=session_answered,
             session_waiting=waiting,
+            schedule=schedule,
             next_pairs=next_pairs_text(schedule, env_step, session, labels_used, rate, waiting),
             success=success,
             returns=Curve.of(self.store.metrics(self.run_id, RETURN_METRIC)),

@@ -1,23 +1,38 @@
-"""A whole `rune serve` run labelled in Chromium by a simulated person who answers like the oracle.
+"""The headline benchmark: `rune serve`'s default run, labelled in Chromium by a simulated person.
 
-    .venv/bin/python bench/label_in_browser.py --out experiments/browser-run [-- SERVE OPTIONS]
+    .venv/bin/python bench/label_in_browser.py --out experiments/browser-run --seeds 0 1 2 [-- SERVE OPTIONS]
 
-It starts `rune serve` as a user would (the default run unless options follow `--`), opens the
-app in headless Chromium, types a name and then labels every pair the app shows by clicking
-"Left is better", "Right is better" or "Equally good", choosing from the segments' true returns
-(read from the run's store, which the page never shows), until the trainer reports "done". Every
-label goes through the page, the viser server and the store, as a person's would.
+For each seed it starts `rune serve --seed SEED` as a user would (the default run unless options
+follow `--`), opens the printed URL in headless Chromium at 1280x800, types a name, and then
+labels every pair the page shows: it looks at the pair for `--look` seconds (3 by default), then
+clicks "Left is better", "Right is better" or "Equally good" as the oracle would, from the
+segments' true returns (read from the run's store; the page never shows them). Every label goes
+through the page, the viser server and the store, as a person's would. It stops when the trainer
+reports the run finished.
 
-Written to `--out`: `labels.csv` (per label: query id, choice, seconds the pair was on screen
-before the click, seconds from the click to what came next, and what that was: the next pair's
-clip, or the notice that nothing is pending until the trainer asks again), `metrics.csv` (the
-run's own), screenshots of the labelling and progress views along the way, and `summary.md`.
+Reported per seed (the figures are declared here, before the runs):
+
+- seconds from `rune serve` printing its URL to the first clickable pair (clip on screen,
+  buttons enabled);
+- the no-pair share: of the time from the first pair to the click that spends the budget, the
+  share with no clickable pair on screen (from each click to the next clip playing, measured
+  by polling the page every 0.1 s, so it includes the page's own latency);
+- labels used; the trainer's env-step rate while the person labels; wall time from the command to
+  the end of the run;
+- the final success rate in the results protocol: the mean of the last 3 evaluations of 10
+  deterministic episodes.
+
+Written to `--out/seed-N/`: `labels.csv` (per label: query id, choice, seconds on screen, seconds
+from the previous click to this pair being clickable), the run's `metrics.csv`, screenshots, and to
+`--out/summary.md` the table over seeds.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
+import datetime
 import re
 import shutil
 import subprocess
@@ -29,19 +44,40 @@ from typing import Any
 import numpy as np
 from bench_app import CHROMIUM_ARGS, start_labelling  # bench/ is on the path of a bench script
 
+from rune import metrics
 from rune.store import Store
 from teachers import make_teacher
 
-NEXT = """(() => {
+SHOWN = """(() => {
   const pair = document.querySelector('.rune-pair[data-query-id]');
-  if (pair && pair.dataset.queryId !== '%d' && pair.querySelector('video, img')) return 'clip';
-  const notice = document.querySelector('.rune-notice');
-  return notice && !notice.dataset.queryId ? 'nothing pending' : false;
+  if (!pair || !pair.querySelector('video, img')) return null;
+  const left = [...document.querySelectorAll('button')].find(b => b.textContent.trim() === 'Left is better');
+  return left && !left.disabled ? Number(pair.dataset.queryId) : null;
 })()"""
-"""What follows a click on query %d: the next pair's clip, the idle notice, or not yet (false)."""
+"""The query whose clip is on screen with the buttons enabled, or null."""
 BUTTONS = {
     "left": "Left is better", "right": "Right is better", "equal": "Equally good", "skip": "Can't tell",
 }  # fmt: skip
+POLL_SECONDS = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class SeedResult:
+    """One seed's figures."""
+
+    seed: int
+    first_pair: float
+    """Seconds from the URL to the first clickable pair."""
+    no_pair_share: float
+    """Share of the labelling span with no clickable pair."""
+    labels: int
+    steps_per_second: float
+    """The trainer's env-step rate while the person labelled."""
+    wall_minutes: float
+    """From the command to the run's end."""
+    final_success: float
+    """Mean of the last 3 evaluations."""
+    evaluations: list[tuple[int, float]]
 
 
 def start_serve(out: Path, port: int, options: list[str]) -> tuple[subprocess.Popen[bytes], str, str]:
@@ -52,114 +88,159 @@ def start_serve(out: Path, port: int, options: list[str]) -> tuple[subprocess.Po
     while serve.poll() is None:
         if match := re.search(r"rune serve: (http://\S+)\s+\(run (\S+) in", (out / "serve.log").read_text()):
             return serve, match.group(1), match.group(2)
-        time.sleep(0.5)
+        time.sleep(0.05)
     raise RuntimeError(f"rune serve exited with {serve.returncode}: see {out / 'serve.log'}")
 
 
-def shown_query(page: Any) -> int | None:
-    """The query on screen, or None while the app says there is nothing to label."""
-    pair = page.locator(".rune-pair[data-query-id]")
-    return int(pair.get_attribute("data-query-id")) if pair.count() else None
+def run_seed(browser: Any, out: Path, seed: int, port: int, look: float, options: list[str]) -> SeedResult:
+    """One whole run of the default app, labelled in the page; its figures."""
+    run_dir = out / "run"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    teacher = make_teacher("oracle", rng=np.random.default_rng(seed), episode_length=500)
+    rows: list[tuple[int, str, float, float]] = []
+    start = time.monotonic()
+    serve, url, run_id = start_serve(out, port, ["--seed", str(seed), *options])
+    url_at = time.monotonic()
+    try:
+        with Store.open(run_dir) as store:
+            page = start_labelling(browser, url, f"oracle {seed}", timeout=120)
+            while store.get_run(run_id) is None:  # the trainer process creates it
+                time.sleep(POLL_SECONDS)
+            budget = int(store.get_run(run_id).config["feedback"])  # type: ignore[union-attr]
+            first_pair = spent_at = None
+            wall_first = wall_spent = 0.0
+            no_pair, since = 0.0, time.monotonic()
+            while store.get_run(run_id).status not in ("finished", "failed"):  # type: ignore[union-attr]
+                query_id = None if spent_at is not None else page.evaluate(SHOWN)
+                if query_id is None or (rows and query_id == rows[-1][0]):  # the page not yet updated
+                    page.wait_for_timeout(POLL_SECONDS * 1000 if spent_at is None else 2000)
+                    continue
+                now = time.monotonic()
+                if first_pair is None:
+                    first_pair, wall_first = now, time.time()
+                    page.screenshot(path=str(out / "first-pair.png"))
+                elif spent_at is None:
+                    no_pair += now - since
+                query = store.get_query(query_id)
+                left, right = (store.get_segment(i) for i in (query.segment0_id, query.segment1_id))
+                choice = teacher.choose(left.true_reward, right.true_reward)
+                waited = now - since if rows else 0.0
+                page.wait_for_timeout(look * 1000)
+                page.get_by_role("button", name=BUTTONS[choice], exact=True).click()
+                since = time.monotonic()
+                rows.append((query_id, choice, since - now, waited))
+                if choice != "skip" and sum(r[1] != "skip" for r in rows) >= budget:
+                    spent_at, wall_spent = since, time.time()
+                if len(rows) % 50 == 1:
+                    page.screenshot(path=str(out / f"labelling-{len(rows):04d}.png"))
+                    print(f"seed {seed}: {len(rows)} labels after {since - start:.0f} s", flush=True)
+            end = time.monotonic()
+            page.wait_for_timeout(3000)
+            page.screenshot(path=str(out / "done.png"), full_page=True)
+            page.context.close()
+            rate = _step_rate(store, run_id, wall_first, wall_spent or time.time())
+    finally:
+        serve.terminate()
+        serve.wait(timeout=60)
+    shutil.copy(run_dir / "metrics.csv", out / "metrics.csv")
+    _write_labels(out, rows)
+    span = (spent_at or end) - (first_pair or end)
+    evaluations = _evaluations(out / "metrics.csv")
+    return SeedResult(
+        seed=seed,
+        first_pair=(first_pair or end) - url_at,
+        no_pair_share=no_pair / span if span > 0 else float("nan"),
+        labels=sum(r[1] != "skip" for r in rows),
+        steps_per_second=rate,
+        wall_minutes=(end - start) / 60,
+        final_success=float(np.mean([s for _, s in evaluations[-3:]])) if evaluations else float("nan"),
+        evaluations=evaluations,
+    )
+
+
+def _step_rate(store: Store, run_id: str, t0: float, t1: float) -> float:
+    """Env steps per second between two wall-clock times, from the episodes' end points."""
+    points = [
+        (datetime.datetime.fromisoformat(p.created_at).timestamp(), p.step)
+        for p in store.metrics(run_id, metrics.TRAIN_RETURN)
+    ]
+    inside = [(t, step) for t, step in points if t0 <= t <= t1]
+    if len(inside) < 2:
+        return float("nan")
+    return (inside[-1][1] - inside[0][1]) / (inside[-1][0] - inside[0][0])
+
+
+def _evaluations(path: Path) -> list[tuple[int, float]]:
+    with path.open() as f:
+        rows = [
+            (int(r["step"]), float(r["value"]))
+            for r in csv.DictReader(f)
+            if r["name"] == metrics.EVAL_SUCCESS
+        ]
+    return sorted(rows)
+
+
+def _write_labels(out: Path, rows: list[tuple[int, str, float, float]]) -> None:
+    with (out / "labels.csv").open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["query", "choice", "seconds_on_screen", "seconds_without_a_pair_before"])
+        writer.writerows(rows)
+
+
+def summary(results: list[SeedResult], look: float, options: list[str]) -> str:
+    """The per-seed table as markdown."""
+
+    def mean_std(values: list[float]) -> str:
+        a = np.array(values)
+        return f"{a.mean():.2f} ± {a.std(ddof=1):.2f}" if len(a) > 1 else f"{a.mean():.2f}"
+
+    lines = [
+        f"`rune serve {' '.join(options)}` labelled in Chromium by the oracle after {look:g} s a pair.",
+        "",
+        "| seed | URL to first pair (s) | no-pair share | labels | steps/s while labelling | wall time (min)"
+        " | final success (last 3 evals) | evaluations |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in results:
+        evals = ", ".join(f"{s:.1f}" for _, s in r.evaluations)
+        lines.append(
+            f"| {r.seed} | {r.first_pair:.1f} | {100 * r.no_pair_share:.1f}% | {r.labels}"
+            f" | {r.steps_per_second:.1f} | {r.wall_minutes:.1f} | {r.final_success:.2f} | {evals} |"
+        )
+    columns = [
+        mean_std([r.first_pair for r in results]),
+        mean_std([100 * r.no_pair_share for r in results]) + "%",
+        "",
+        mean_std([r.steps_per_second for r in results]),
+        mean_std([r.wall_minutes for r in results]),
+        mean_std([r.final_success for r in results]),
+        "",
+    ]
+    lines.append("| mean ± std | " + " | ".join(columns) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("experiments/browser-run"))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--port", type=int, default=8093)
-    parser.add_argument("--look", type=float, default=1.0, help="seconds the person watches a pair")
-    parser.add_argument("--screenshot-every", type=int, default=100, help="labels between screenshots")
+    parser.add_argument("--look", type=float, default=3.0, help="seconds the person watches a pair")
     parser.add_argument("serve_options", nargs="*", help="options for rune serve, after --")
     args = parser.parse_args()
     from playwright.sync_api import sync_playwright
 
-    out: Path = args.out
-    run_dir = out / "run"
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    teacher = make_teacher("oracle", rng=np.random.default_rng(0), episode_length=500)
-    rows: list[tuple[int, str, float, float, str]] = []
-    start = time.monotonic()
-    serve, url, run_id = start_serve(out, args.port, args.serve_options)
-    try:
-        with sync_playwright() as playwright, Store.open(run_dir) as store:
-            browser = playwright.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
-            page = start_labelling(browser, url, "oracle in the browser", timeout=120)
-            close = page.locator(".mantine-Notification-closeButton")  # headless Chromium's WebGL notice
-            if close.count():
-                close.first.click()
-            while store.get_run(run_id) is None:  # the trainer process creates it
-                time.sleep(0.5)
-            shown_at = time.monotonic()
-            while store.get_run(run_id).status not in ("finished", "failed"):  # type: ignore[union-attr]
-                query_id = shown_query(page)
-                if query_id is None:
-                    page.wait_for_timeout(500)
-                    shown_at = time.monotonic()
-                    continue
-                query = store.get_query(query_id)
-                left, right = (store.get_segment(i) for i in (query.segment0_id, query.segment1_id))
-                choice = teacher.choose(left.true_reward, right.true_reward)
-                page.wait_for_timeout(args.look * 1000)
-                looked = time.monotonic() - shown_at
-                clicked = time.monotonic()
-                page.get_by_role("button", name=BUTTONS[choice], exact=True).click()
-                after = page.wait_for_function(NEXT % query_id, timeout=600_000).json_value()
-                shown_at = time.monotonic()
-                rows.append((query_id, choice, looked, shown_at - clicked, after))
-                if len(rows) % args.screenshot_every == 1:
-                    page.screenshot(path=str(out / f"labelling-{len(rows):04d}.png"))
-                    print(f"{len(rows)} labels after {time.monotonic() - start:.0f} s", flush=True)
-            page.wait_for_timeout(3000)
-            page.screenshot(path=str(out / "done.png"), full_page=True)
-            browser.close()
-    finally:
-        serve.terminate()
-        serve.wait(timeout=60)
-    wall = time.monotonic() - start
-    write_results(out, run_dir, rows, wall)
-
-
-def write_results(
-    out: Path, run_dir: Path, rows: list[tuple[int, str, float, float, str]], wall: float
-) -> None:
-    with (out / "labels.csv").open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["query", "choice", "seconds_on_screen", "seconds_click_to_next", "next"])
-        writer.writerows(rows)
-    shutil.copy(run_dir / "metrics.csv", out / "metrics.csv")
-    with Store.open(run_dir) as store:
-        run_id = store.runs()[0].id
-        stored = store.count_labels(run_id)
-        curve = [
-            (step, values["eval/success_rate"], values["eval/return"])
-            for step, values in sorted(_eval_rows(out / "metrics.csv").items())
-        ]
-    waits = np.array([r[3] for r in rows if r[4] == "clip"] or [np.nan])
-    idle = sum(r[4] != "clip" for r in rows)
-    lines = [
-        "# A whole run labelled in the browser",
-        "",
-        f"{len(rows)} labels clicked in Chromium, {stored} in the store; {wall / 60:.0f} min in all.",
-        f"Click to the next pair's clip on screen: median {np.median(waits):.2f} s, 95th percentile"
-        f" {np.percentile(waits, 95):.2f} s, over the {len(waits)} labels that had a next pair; after"
-        f" the other {idle} the page said nothing was pending until the trainer's next session.",
-        "",
-        "| env steps | eval success rate | eval return |",
-        "| --- | --- | --- |",
-        *(f"| {step} | {success:.2f} | {ret:.0f} |" for step, success, ret in curve),
-    ]
-    (out / "summary.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-
-
-def _eval_rows(path: Path) -> dict[int, dict[str, float]]:
-    rows: dict[int, dict[str, float]] = {}
-    with path.open() as f:
-        for row in csv.DictReader(f):
-            if row["name"].startswith("eval/"):
-                rows.setdefault(int(row["step"]), {})[row["name"]] = float(row["value"])
-    return {step: v for step, v in rows.items() if "eval/success_rate" in v and "eval/return" in v}
+    results = []
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        for seed in args.seeds:
+            out = args.out / f"seed-{seed}"
+            results.append(run_seed(browser, out, seed, args.port, args.look, args.serve_options))
+            (args.out / "summary.md").write_text(summary(results, args.look, args.serve_options))
+            print(summary(results, args.look, args.serve_options), flush=True)
+        browser.close()
 
 
 if __name__ == "__main__":

@@ -128,6 +128,11 @@ class ReplayBuffer:
             self._label(np.arange(start, min(start + chunk, self.size)), fn, version)
         self.labelled_until = self.total_added
 
+    def relabel_slots(self, fn: RewardFn, version: int, slots: np.ndarray) -> None:
+        """Recompute the rewards of `slots` only (a relabelling spread over many steps)."""
+        if len(slots):
+            self._label(slots, fn, version)
+
     def label_new(self, fn: RewardFn, version: int) -> int:
         """Label the transitions added since the last `relabel` or `label_new`; return how many."""
         n = min(self.total_added - self.labelled_until, self.size)

@@ -11,6 +11,7 @@ import torch
 
 from rune.buffer import ReplayBuffer
 from rune.envs import MetaWorldEnv
+from rune.types import Segment, TaskState
 
 
 class Policy(Protocol):
@@ -98,18 +99,53 @@ class EvalStats:
     """Fraction of episodes in which the task was ever solved."""
     mean_return: float
     """Mean true return per episode."""
+    first_episode: Segment | None = None
+    """The first episode whole, with its physics states to re-render it (when asked for)."""
+    first_success: bool = False
+    """Whether the first episode solved the task."""
 
 
-def evaluate(agent: Policy, env: MetaWorldEnv, episodes: int) -> EvalStats:
-    """Run `episodes` deterministic episodes and report success rate and mean true return."""
+EVAL_EPISODE = -1
+"""The `episode` of a recorded evaluation episode (training episodes count from 0)."""
+
+
+def evaluate(agent: Policy, env: MetaWorldEnv, episodes: int, record_first: bool = False) -> EvalStats:
+    """Run `episodes` deterministic episodes and report success rate and mean true return.
+
+    `record_first` keeps the first episode as a `Segment`, so that people can watch what the
+    policy does now.
+    """
     successes, returns = [], []
-    for _ in range(episodes):
+    first: Segment | None = None
+    for i in range(episodes):
         obs, total, success, done = env.reset(), 0.0, False, False
+        task_state, steps = env.task_state, []
         while not done:
-            action = agent.act(torch.from_numpy(obs).to(agent.device), deterministic=True)
-            result = env.step(action.cpu().numpy())
+            action = agent.act(torch.from_numpy(obs).to(agent.device), deterministic=True).cpu().numpy()
+            physics = env.physics_state() if record_first and i == 0 else None
+            result = env.step(action)
+            if physics is not None:
+                steps.append((obs, action, result.reward, physics))
             obs, total, success = result.obs, total + result.reward, success or result.success
             done = result.terminated or result.truncated
+        if steps and task_state is not None:
+            first = _episode_segment(steps, task_state)
         successes.append(success)
         returns.append(total)
-    return EvalStats(float(np.mean(successes)), float(np.mean(returns)))
+    first_success = bool(successes[0]) if successes else False
+    return EvalStats(float(np.mean(successes)), float(np.mean(returns)), first, first_success)
+
+
+def _episode_segment(
+    steps: list[tuple[np.ndarray, np.ndarray, float, np.ndarray]], task_state: TaskState
+) -> Segment:
+    obs, act, reward, physics = zip(*steps, strict=True)
+    return Segment(
+        obs=np.asarray(obs, np.float32),
+        act=np.asarray(act, np.float32),
+        true_reward=np.asarray(reward, np.float32),
+        physics=np.asarray(physics, np.float64),
+        task_state=task_state,
+        episode=EVAL_EPISODE,
+        start=0,
+    )

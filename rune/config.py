@@ -19,6 +19,10 @@ Method = Literal["rune", "pebble", "statent", "disagreement", "icm", "task-rewar
 exploration baselines; `task-reward`: SAC on the environment's own reward with no labels and no
 pre-training, the upper bound the paper's figures plot."""
 
+ScheduleKind = Literal["sessions", "continuous"]
+"""When labels are asked: in the paper's feedback sessions, or continuously ahead of people
+(`rune.schedule` says how)."""
+
 PPO_METHODS: tuple[Method, ...] = ("rune", "pebble")
 """Methods PrefPPO supports (the paper compares PrefPPO with and without RUNE)."""
 
@@ -90,10 +94,23 @@ class TrainConfig:
     unsup_steps: int = 9000
     """Steps of unsupervised pre-training on the k-NN state-entropy reward (SAC; `--algo ppo`
     reads `--ppo.unsup-steps`)."""
+    schedule: ScheduleKind = "sessions"
+    """When labels are asked: `sessions` (the paper's: `session_size` pairs every
+    `session_interval` steps, training waits for them) or `continuous` (pairs kept ready ahead of
+    people, the reward model retrained as labels arrive, nobody waits; `--algo sac` only)."""
     session_interval: int = 10_000
-    """Environment steps between feedback sessions."""
+    """Environment steps between feedback sessions (`sessions`)."""
     session_size: int = 50
-    """Queries asked per feedback session."""
+    """Queries asked per feedback session (`sessions`)."""
+    queue_min: int = 4
+    """`continuous`: more pairs are asked once fewer than this wait for a label."""
+    queue_max: int = 10
+    """`continuous`: most pairs waiting for a label at once (also the labels open from the start)."""
+    retrain_every: int = 10
+    """`continuous`: new labels between trainings of the reward model (warm-started)."""
+    spend_by: float = 0.5
+    """`continuous`: fraction of the run's steps by which the whole budget is open to labelling;
+    the budget opens evenly from the seed steps to there."""
     segment_length: int = 50
     """Steps per segment shown in a query."""
     ensemble_size: int = 3
@@ -111,7 +128,7 @@ class TrainConfig:
     environment step (B-Pref's `reset_update`)."""
     reward_epochs: int = 10
     """Most epochs of reward-model training per session (SAC; `--algo ppo` reads
-    `--ppo.reward-epochs`)."""
+    `--ppo.reward-epochs`; `continuous` runs `retrain_every / session_size` of them per retraining)."""
     reward_accuracy_stop: float = 0.97
     """Stop reward training early once the members' mean training accuracy reaches this (B-Pref: 0.97)."""
     reward_batch_size: int = 128
@@ -127,6 +144,9 @@ class TrainConfig:
     """Environment steps between evaluations."""
     eval_episodes: int = 10
     """Deterministic episodes per evaluation."""
+    show_eval: bool = False
+    """Keep each evaluation's first episode in the store, for the app's "what the robot does now"
+    clip (`rune serve` turns it on)."""
     epic_samples: int = 2000
     """Random-policy transitions on which the EPIC distance to the true reward is measured; 0: off."""
     checkpoint_every: int = 10_000
@@ -156,8 +176,17 @@ class TrainConfig:
         return self.seed_steps + self.unsup_steps
 
     def reward_update_epochs(self) -> int:
-        """Most epochs of reward training per session for this run's algorithm."""
-        return self.ppo.reward_epochs if self.algo == "ppo" else self.reward_epochs
+        """Most epochs of reward training per session (or retraining) for this run's algorithm.
+
+        `continuous` retrains warm every `retrain_every` labels rather than every `session_size`,
+        so it runs that fraction of a session's epochs (at least one): the same training per label
+        as the paper's schedule, and SAC stops for a fraction of the time.
+        """
+        if self.algo == "ppo":
+            return self.ppo.reward_epochs
+        if self.schedule == "continuous":
+            return max(1, math.ceil(self.reward_epochs * self.retrain_every / self.session_size))
+        return self.reward_epochs
 
     def bonus_weight(self) -> tuple[float, float]:
         """(beta0, rho) of the intrinsic reward's weight for this run's algorithm."""
@@ -202,6 +231,7 @@ def validate(config: TrainConfig) -> None:
         "ensemble-size": config.ensemble_size, "candidate-factor": config.candidate_factor,
         "eval-every": config.eval_every, "checkpoint-every": config.checkpoint_every,
         "candidate-episodes": config.candidate_episodes, "knn-k": config.knn_k,
+        "queue-max": config.queue_max, "retrain-every": config.retrain_every,
     }  # fmt: skip
     for name, value in positive.items():
         if value <= 0:
@@ -213,6 +243,8 @@ def validate(config: TrainConfig) -> None:
     for name, value in counts.items():
         if value < 0:
             raise ConfigError(f"--{name} must not be negative, got {value}")
+    if config.schedule == "continuous":
+        _validate_continuous(config)
     if config.algo == "sac" and config.seed_steps < config.sac.sizes.batch_size:
         raise ConfigError(f"--seed-steps must be at least the SAC batch size ({config.sac.sizes.batch_size})")
     if config.algo == "ppo":
@@ -229,6 +261,24 @@ def validate(config: TrainConfig) -> None:
 
     if config.selector not in SELECTORS:
         raise ConfigError(f"unknown --selector {config.selector!r}: choose one of {', '.join(SELECTORS)}")
+
+
+def _validate_continuous(config: TrainConfig) -> None:
+    """The checks `--schedule continuous` adds."""
+    if config.algo != "sac":
+        raise ConfigError("--schedule continuous needs --algo sac: PrefPPO learns in sessions")
+    if not 0 < config.queue_min <= config.queue_max:
+        raise ConfigError(
+            f"--queue-min must lie in [1, --queue-max], got {config.queue_min} "
+            f"(--queue-max {config.queue_max})"
+        )
+    if not 0 < config.spend_by <= 1:
+        raise ConfigError(f"--spend-by must lie in (0, 1], got {config.spend_by}")
+    if round(config.spend_by * config.steps) <= config.seed_steps:
+        raise ConfigError(
+            f"--spend-by {config.spend_by} of {config.steps} steps ends before the {config.seed_steps} seed "
+            "steps do: raise --spend-by or --steps"
+        )
 
 
 def _validate_ppo(config: TrainConfig) -> None:

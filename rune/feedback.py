@@ -47,16 +47,19 @@ class FeedbackLoop:
         """Labels the run may still ask for."""
         return max(0, self.config.feedback - self.labels_used())
 
-    def ask(self, buffer: ReplayBuffer, session: int, first: bool) -> list[int]:
-        """Select this session's pairs from recent episodes and put them to labellers."""
+    def ask(self, buffer: ReplayBuffer, session: int, first: bool, n: int | None = None) -> list[int]:
+        """Select `n` pairs (default: a session's) from recent episodes and put them to labellers.
+
+        The candidates number `candidate_factor` per pair asked, and never fewer than for a full
+        queue of the `continuous` schedule, which often tops up a pair or two at a time.
+        """
         c = self.config
-        n = min(c.session_size, self.budget_left())
+        n = min(c.session_size if n is None else n, self.budget_left())
         starts = buffer.segment_starts(c.segment_length, c.candidate_episodes)
         if n == 0 or len(starts) < 2:
             return []
-        candidates = sample_candidates(
-            buffer.obs, buffer.act, starts, c.segment_length, n * c.candidate_factor, self.rng
-        )
+        pool = c.candidate_factor * (max(n, c.queue_max) if c.schedule == "continuous" else n)
+        candidates = sample_candidates(buffer.obs, buffer.act, starts, c.segment_length, pool, self.rng)
         selector = make_selector(selector_for_session(c.selector, 0 if first else session))
         chosen = selector.select(candidates, n, self.ensemble, self.rng)
         rows = []
@@ -80,6 +83,13 @@ class FeedbackLoop:
                 continue
             heartbeat()
             time.sleep(WAIT_POLL_SECONDS)
+
+    def answer_pending(self) -> bool:
+        """Have a scripted teacher answer whatever is pending now; False when people label."""
+        if self.labeller is None:
+            return False
+        self.labeller()
+        return True
 
     def dataset(self) -> TrainingPairs | None:
         """Every non-skip label of the run so far, as a training set (None before the first)."""
@@ -108,6 +118,12 @@ class FeedbackLoop:
     def relabel(self, buffer: ReplayBuffer, version: int) -> None:
         """Every stored transition gets r_ext = ensemble mean and r_int = ensemble std."""
         buffer.relabel(self.ensemble.predict, version)
+
+    def relabel_chunk(self, buffer: ReplayBuffer, version: int, start: int, n: int) -> int | None:
+        """Relabel slots `[start, start + n)`; the next slot to relabel, or None once the pass is done."""
+        stop = min(start + n, buffer.size)
+        buffer.relabel_slots(self.ensemble.predict, version, np.arange(start, stop))
+        return stop if stop < buffer.size else None
 
     def label_new(self, buffer: ReplayBuffer, version: int) -> int:
         """The transitions stored since the last (re)labelling get the ensemble's mean and std."""

@@ -1,4 +1,4 @@
-"""The run directory: its files, whether it can resume, its stored configuration and schedule, its lock.
+"""The run directory: its files, whether it can resume, its stored configuration, its lock.
 
 Everyone who asks about a run directory asks `RunDir`: the trainers, the web app and the
 experiment grid. The lock (`RunLock`) is an advisory `flock` on `trainer.lock` in the run
@@ -33,41 +33,6 @@ METRICS_CSV = "metrics.csv"
 RunState = Literal["new", "finished", "resume", "restart"]
 """What a run directory holds: nothing yet; a finished run; a run to continue from its checkpoint;
 or a run that died before its first checkpoint (or an unreadable store), to start again."""
-
-
-@dataclasses.dataclass(frozen=True)
-class Schedule:
-    """When a run asks for labels."""
-
-    first_session: int
-    """Env step of the first feedback session (the end of pre-training)."""
-    interval: int
-    """Env steps between sessions."""
-    steps: int
-    """Env steps of the whole run."""
-    budget: int
-    """Total label budget."""
-    session_size: int
-    """Queries asked per session."""
-
-    @classmethod
-    def of(cls, config: TrainConfig) -> Schedule:
-        """The schedule `config` trains on."""
-        return cls(
-            first_session=config.first_session_step(),
-            interval=config.session_interval,
-            steps=config.steps,
-            budget=config.feedback,
-            session_size=config.session_size,
-        )
-
-    def next_session_step(self, last_session: int | None) -> int:
-        """Env step of the session after `last_session` (None: before the first).
-
-        A session starts on the first step at or past its due step and the wait for labels
-        takes no steps, so session k starts at exactly `first_session + k * interval`.
-        """
-        return self.first_session + (0 if last_session is None else last_session + 1) * self.interval
 
 
 @dataclasses.dataclass(frozen=True)

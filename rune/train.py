@@ -1,10 +1,12 @@
 """The PEBBLE/RUNE training loop (Algorithm 1 of the paper) as a short sequence of named phases.
 
 Phases, in order: random seed steps; unsupervised pre-training on a k-NN state-entropy reward;
-then, every `session_interval` steps while the label budget lasts, a feedback session (ask
-queries through the store, wait for labels, train the reward ensemble, relabel the buffer); SAC
-updates on `r_ext + beta_t * r_int` throughout. Everything needed to resume lives in the run
-directory.
+then SAC updates on `r_ext + beta_t * r_int` with the learned reward. Labels come on the run's
+schedule (`rune.schedule`): in `sessions`, every `session_interval` steps from the end of
+pre-training while the budget lasts (ask queries through the store, wait for labels, train the
+reward ensemble, relabel the buffer); in `continuous`, pairs are kept ready from the end of the
+seed steps, the ensemble retrains every `retrain_every` new labels and the buffer is relabelled a
+chunk per step, and the loop never waits. Everything needed to resume lives in the run directory.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from rune.reward_model import RewardEnsemble
 from rune.rundir import RunDir, RunLockedError, config_record
 from rune.runtime import retain_freed_memory
 from rune.sac import SAC
+from rune.schedule import Schedule
 from rune.store import Store, StoreError
 
 Phase = Literal[
@@ -74,7 +77,13 @@ class Progress:
     last_success: float = 0.0
     """Latest evaluation's success rate."""
     sessions_trained: int = 0
-    """Feedback sessions whose labels the reward model has learned from."""
+    """Trainings of the reward model so far (the version of its rewards in the buffer)."""
+    pretrained: bool = False
+    """Pre-training has ended: the agent learns from the learned reward."""
+    labels_trained: int = 0
+    """Labels (skips not counted) the reward model last trained on."""
+    relabel_next: int | None = None
+    """`continuous`: the next buffer slot of a relabelling pass under way (None: none is)."""
     seconds: float = 0.0
     """Wall seconds the run has spent in this and earlier processes, up to the last evaluation or
     checkpoint."""
@@ -101,6 +110,13 @@ PAUSE_CHECK_EVERY = 50
 """Env steps between checks of whether the app paused the run (PPO checks once per rollout)."""
 PAUSE_POLL_SECONDS = 0.5
 """How often a paused run checks whether it may continue."""
+RELABEL_CHUNK = 2048
+"""`continuous`: buffer slots relabelled per environment step after a reward training, so SAC
+never stops for a whole pass (about 1 ms per thousand slots on two cores)."""
+
+
+EVAL_CLIP_EVENT = "eval-episode"
+"""The event announcing a recorded evaluation episode: `"<segment id> <env step> solved|not solved"`."""
 
 
 def _crossed(before: int, after: int, every: int) -> bool:
@@ -144,8 +160,9 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.beta = ExponentialDecay(*config.bonus_weight())
         self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
         self.metrics = MetricsLog(store, run_id, self.files.metrics)
+        self.schedule = Schedule.of(config)
         self.progress = Progress(
-            next_session_step=config.first_session_step(), next_eval_step=config.eval_every
+            next_session_step=self.schedule.first_session, next_eval_step=config.eval_every
         )
         self.coverage: Coverage | None = None
         if config.epic_samples > 0:
@@ -154,7 +171,8 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.phase: Phase | None = None
         self._collector: Collector | None = None  # `run` starts it: starting resets the environment
         self.asks_labels = config.method != "task-reward"
-        self.next_pause_check = 0
+        self.continuous = self.asks_labels and self.schedule.continuous
+        self.next_check = 0
 
     # What each algorithm supplies.
 
@@ -188,9 +206,11 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         if p.awaiting is not None:
             self.finish_session(p.awaiting)
         while p.env_step < c.steps:
-            if p.env_step >= self.next_pause_check:
+            if p.env_step >= self.next_check:
                 self.hold_while_paused()
-                self.next_pause_check = p.env_step + PAUSE_CHECK_EVERY
+                if self.continuous:
+                    self.feedback_as_labels_arrive()
+                self.next_check = p.env_step + PAUSE_CHECK_EVERY
             if self.session_due():
                 self.feedback_session()
             before = p.env_step
@@ -208,6 +228,8 @@ class RunLoop(abc.ABC, Generic[AgentT]):
                     refresh=False,
                 )
         bar.close()
+        if self.continuous:
+            self.store.close_open_sessions(self.run_id)  # the run learns from no more labels
         if p.next_eval_step != p.env_step + c.eval_every:  # not evaluated at this very step
             self.evaluate()
         self.save_checkpoint()
@@ -221,9 +243,45 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         return self._collector
 
     def session_due(self) -> bool:
-        """Whether a feedback session should start now."""
+        """Whether a feedback session should start now (`sessions` schedule)."""
         p = self.progress
-        return self.asks_labels and p.env_step >= p.next_session_step and self.feedback.budget_left() > 0
+        if not self.asks_labels or self.continuous or p.env_step < p.next_session_step:
+            return False
+        return self.feedback.budget_left() > 0
+
+    def feedback_as_labels_arrive(self) -> None:
+        """`continuous`: top the queue of pairs up, retrain on new labels, end pre-training when due.
+
+        Nothing here waits: pairs are asked within the schedule's pace, a scripted teacher answers
+        what is pending at once, and the reward model retrains every `retrain_every` new labels
+        (and once more on the last ones when the budget is spent).
+        """
+        p, c = self.progress, self.config
+        used = self.feedback.labels_used()
+        n = self.schedule.to_ask(p.env_step, used, self.store.pending_count(self.run_id))
+        if n > 0 and self.feedback.ask(self.buffer, p.session, first=p.sessions_trained == 0, n=n):
+            p.session += 1
+        if self.feedback.answer_pending():
+            used = self.feedback.labels_used()
+        new = used - p.labels_trained
+        if new >= c.retrain_every or (new > 0 and used >= c.feedback):
+            self.retrain()
+        if not p.pretrained and p.sessions_trained > 0 and p.env_step >= self.schedule.first_session:
+            self.learned_from_session(first=True)
+            p.pretrained = True
+
+    def retrain(self) -> None:
+        """`continuous`: train the ensemble (warm) on every label so far; then relabel the buffer a
+        chunk per step."""
+        p = self.progress
+        stats = self.feedback.train_reward()
+        if stats is None:
+            return
+        p.sessions_trained += 1
+        p.labels_trained = stats.n_labels
+        self.metrics.log(p.env_step, reward_metrics(stats))
+        if p.pretrained:
+            p.relabel_next = 0
 
     def env_step(self, action: np.ndarray) -> None:
         """One environment step into the buffer; a finished episode's true return into the metrics."""
@@ -310,17 +368,20 @@ class RunLoop(abc.ABC, Generic[AgentT]):
                 f"{self.run_dir} holds a checkpoint this version cannot read ({one_line(error)}): start the "
                 "run again in a new --run-dir"
             ) from error
-        self.progress = Progress(**state["progress"])
+        stored = state["progress"]  # checkpoints from before `pretrained` ended it with the first session
+        self.progress = Progress(**{"pretrained": stored["sessions_trained"] > 0, **stored})
         self.agent.load_state_dict(state["agent"])
         self.ensemble.load_state_dict(state["ensemble"])
         self.state_entropy.load_state_dict(state["state_entropy"])
         self.rng.bit_generator.state = state["rng"]
         if "intrinsic" in state:  # PrefPPO checkpoints from before the shared loop have none (stateless)
             self.intrinsic.load_state_dict(state["intrinsic"])
-        # Queries asked after the checkpoint are in the store: wait for them, never ask again.
+        # Queries asked after the checkpoint are in the store: never ask them again, and in
+        # `sessions` wait for them (in `continuous` they are simply still in the queue).
         last = self.store.last_session(self.run_id)
         if last is not None and last >= self.progress.session:
-            self.progress.awaiting, self.progress.session = last, last + 1
+            self.progress.session = last + 1
+            self.progress.awaiting = None if self.continuous else last
         # A new episode starts on resume: the interrupted one is cut off where the buffer ends.
         self.progress.episode += 1
 
@@ -346,15 +407,22 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         if stats is None:  # every answer was a skip: nothing to learn from yet
             return
         self.progress.sessions_trained += 1  # the reward model's version from here on
+        self.progress.labels_trained = stats.n_labels
         self.learned_from_session(first)
+        self.progress.pretrained = True
         self.metrics.log(self.progress.env_step, reward_metrics(stats))
         self.save_checkpoint()
 
     def evaluate(self) -> None:
         """Deterministic episodes; success rate, true return and the wall time so far into the metrics."""
         self.tick()
-        stats: EvalStats = evaluate(self.agent, self.eval_env, self.config.eval_episodes)
+        c = self.config
+        stats: EvalStats = evaluate(self.agent, self.eval_env, c.eval_episodes, record_first=c.show_eval)
         p = self.progress
+        if stats.first_episode is not None:
+            segment_id = self.store.add_segment(self.run_id, stats.first_episode)
+            outcome = "solved" if stats.first_success else "not solved"
+            self.store.add_event(self.run_id, EVAL_CLIP_EVENT, f"{segment_id} {p.env_step} {outcome}")
         p.eval_seconds += self.tick()
         p.last_success, p.next_eval_step = stats.success_rate, p.env_step + self.config.eval_every
         values = {
@@ -403,7 +471,7 @@ class Trainer(RunLoop[SAC]):
         elif not self.asks_labels:
             self.set_phase("learning")
             self.task_reward_step()
-        elif self.progress.sessions_trained == 0:
+        elif not self.progress.pretrained:
             self.set_phase("pre-training")
             self.pretrain_step()
         else:
@@ -424,7 +492,12 @@ class Trainer(RunLoop[SAC]):
         first (as the reference's `r_hat_std` at every step does), so no sampled transition holds a
         reward nobody computed.
         """
-        self.feedback.label_new(self.buffer, version=self.progress.sessions_trained)
+        p = self.progress
+        if p.relabel_next is not None:
+            p.relabel_next = self.feedback.relabel_chunk(
+                self.buffer, p.sessions_trained, p.relabel_next, RELABEL_CHUNK
+            )
+        self.feedback.label_new(self.buffer, version=p.sessions_trained)
         batch = self.buffer.sample(self.config.sac.sizes.batch_size, self.rng, self.device)
         self.intrinsic.observe(batch)
         batch = dataclasses.replace(batch, int_reward=self.intrinsic.bonus(batch))
@@ -439,6 +512,7 @@ class Trainer(RunLoop[SAC]):
         """Relabel the whole buffer with the new ensemble; after pre-training, fresh critics."""
         self.set_phase("relabelling")
         self.feedback.relabel(self.buffer, version=self.progress.sessions_trained)
+        self.progress.relabel_next = None
         if first:
             self.agent.reset_critic()  # PEBBLE: the pre-trained critic valued the entropy reward
             self.set_phase("learning")

@@ -71,7 +71,7 @@ class PPOTrainer(RunLoop[PPO]):
 
     def advance(self) -> None:
         """Collect one rollout, reward it, and run PPO's epochs on it."""
-        pretraining = self.progress.sessions_trained == 0
+        pretraining = not self.progress.pretrained
         self.set_phase("pre-training" if pretraining else "learning")
         rollout = self.collect_rollout(self.rollout_length())
         reward = self.entropy_reward(rollout) if pretraining else self.learned_reward(rollout)

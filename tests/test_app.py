@@ -36,7 +36,7 @@ from app.trainer_process import SpawnedTrainer, config_from_stored, describe_exi
 from rune import metrics
 from rune.config import TeacherConfig, TrainConfig
 from rune.envs import MetaWorldEnv
-from rune.rundir import Schedule
+from rune.schedule import Schedule
 from rune.store import LabelledQuery, Metric, NewQuery, Store, StoreError
 from rune.types import Label, Query, Segment
 

@@ -25,6 +25,7 @@ from rune.render.clips import (
     encode_pair,
     query_clip,
     render_pair_clip,
+    render_segment_clip,
 )
 from rune.render.frames import FrameRenderer, SegmentRenderer
 from rune.render.main import render_main
@@ -53,6 +54,7 @@ __all__ = [
     "query_clip",
     "render_main",
     "render_pair_clip",
+    "render_segment_clip",
     "select_backend",
     "task_view",
 ]

@@ -128,6 +128,21 @@ def render_pair_clip(
             future.cancel()  # after a failure, skip the frames nobody will encode
 
 
+def render_segment_clip(
+    renderer: SegmentRenderer, segment: Segment, stride: int = 1, fps: float = 20, fmt: ClipFormat = "mp4"
+) -> bytes:
+    """One segment alone, every `stride`-th step (a whole episode at `stride` times the speed)."""
+    if stride < 1:
+        raise ValueError(f"stride must be at least 1, got {stride}")
+    steps = range(0, segment.length, stride)
+    pending = [renderer.submit(segment.task_state, segment.physics[t]) for t in steps]
+    try:
+        return encode_frames((future.result() for future in pending), fps, fmt)
+    finally:
+        for future in pending:
+            future.cancel()
+
+
 def encode_frames(frames: Iterable[np.ndarray], fps: float = 20, fmt: ClipFormat = "mp4") -> bytes:
     """RGB frames, (h, w, 3) uint8 each, as a clip; an MP4 ffmpeg cannot write becomes a GIF.
 

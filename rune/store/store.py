@@ -425,6 +425,14 @@ class Store:
                 [run_id, session, now, now],
             )
 
+    def close_open_sessions(self, run_id: str) -> None:
+        """Close every session of the run still open (a run that ends asks nothing more)."""
+        now = _iso(time.time())
+        with self.transaction():
+            self._write(
+                "UPDATE sessions SET closed_at = ? WHERE run_id = ? AND closed_at IS NULL", [now, run_id]
+            )
+
     def session_closed(self, run_id: str, session: int) -> bool:
         """Whether the session has ended (its pending queries are never handed out again)."""
         row = self._one("SELECT closed_at FROM sessions WHERE run_id = ? AND session = ?", [run_id, session])
@@ -442,12 +450,24 @@ class Store:
             raise StoreError(f"no query {query_id} in {self.path}")
         return _to_query(row)
 
-    def pending_count(self, run_id: str, session: int) -> int:
-        """How many of the session's queries still wait for a label (pending or leased)."""
-        row = self._one(
-            "SELECT count(*) FROM queries WHERE run_id = ? AND session = ? AND status != 'answered'",
-            [run_id, session],
-        )
+    def pending_count(self, run_id: str, session: int | None = None) -> int:
+        """How many of the session's queries still wait for a label (pending or leased).
+
+        `session=None` counts those of every open session of the run: the pairs a labeller may
+        still be shown.
+        """
+        if session is not None:
+            sql, params = (
+                "SELECT count(*) FROM queries q WHERE q.run_id = ? AND q.session = ?",
+                [run_id, session],
+            )
+        else:
+            sql = (
+                "SELECT count(*) FROM queries q JOIN sessions s"
+                " ON s.run_id = q.run_id AND s.session = q.session WHERE q.run_id = ? AND s.closed_at IS NULL"
+            )
+            params = [run_id]
+        row = self._one(sql + " AND q.status != 'answered'", params)
         assert row is not None
         return int(row[0])
 

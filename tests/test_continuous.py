@@ -1,0 +1,169 @@
+"""The continuous schedule: the pace of the budget, and tiny runs of the loop that never waits."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rune.config import ConfigError, TeacherConfig, TrainConfig, validate
+from rune.feedback import FeedbackLoop
+from rune.sac import SACConfig
+from rune.schedule import Schedule
+from rune.store import Store
+from rune.train import TRAINERS, Trainer, run_training
+from teachers import labeller_for
+
+PACED = Schedule(
+    first_session=5000, interval=2500, steps=30_000, budget=200, session_size=50, kind="continuous",
+    first_query=1000, queue_min=4, queue_max=10, spend_by=0.5,
+)  # fmt: skip
+
+
+def test_the_budget_opens_evenly_from_the_seed_steps_to_spend_by() -> None:
+    assert PACED.allowance(999) == 0
+    assert PACED.allowance(1000) == 10  # a full queue from the start
+    assert PACED.allowance(8000) == 10 + 190 // 2
+    assert PACED.allowance(15_000) == 200 and PACED.allowance(29_999) == 200
+    steps = np.arange(0, 30_000, 7)
+    allowed = np.array([PACED.allowance(int(t)) for t in steps])
+    assert (np.diff(allowed) >= 0).all()
+
+
+def test_step_for_is_the_first_step_that_allows_one_more_pair() -> None:
+    for asked in [0, 9, 10, 11, 57, 150, 199]:
+        step = PACED.step_for(asked)
+        assert step is not None and PACED.allowance(step) > asked
+        assert step == PACED.first_query or PACED.allowance(step - 1) <= asked
+    assert PACED.step_for(200) is None
+
+
+def test_to_ask_fills_the_queue_between_its_marks_within_the_pace() -> None:
+    assert PACED.to_ask(env_step=500, labels_used=0, waiting=0) == 0  # still random seed steps
+    assert PACED.to_ask(env_step=1000, labels_used=0, waiting=0) == 10
+    assert PACED.to_ask(env_step=1000, labels_used=6, waiting=4) == 0  # the queue is above its low mark
+    assert PACED.to_ask(env_step=1000, labels_used=7, waiting=3) == 0  # the pace holds the 11th back
+    assert PACED.to_ask(env_step=8000, labels_used=50, waiting=3) == 7  # refilled to the high mark
+    assert PACED.to_ask(env_step=20_000, labels_used=198, waiting=0) == 2  # never past the budget
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"algo": "ppo", "method": "rune"}, "--algo sac"),
+        ({"queue_min": 0}, "--queue-min"),
+        ({"queue_min": 12, "queue_max": 10}, "--queue-min"),
+        ({"spend_by": 0.0}, "--spend-by"),
+        ({"spend_by": 0.01, "steps": 50_000}, "--spend-by"),
+    ],
+)
+def test_bad_continuous_options_name_the_flag(overrides: dict[str, object], message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        validate(TrainConfig(schedule="continuous", **overrides))  # type: ignore[arg-type]
+
+
+TINY = TrainConfig(
+    task="reach-v3", teacher=TeacherConfig("oracle"), schedule="continuous", feedback=30, steps=1400,
+    seed_steps=200, unsup_steps=300, queue_min=2, queue_max=5, retrain_every=6, spend_by=0.6,
+    segment_length=10, max_episode_steps=100, eval_every=10_000, eval_episodes=1, checkpoint_every=700,
+    reward_epochs=50, ensemble_size=2, epic_samples=0, progress=False, threads=1, reset_updates=5,
+    sac=SACConfig(hidden=32, batch_size=64),
+)  # fmt: skip
+"""Pairs from step 200, all 30 open by step 840; pre-training ends at step 500 or the first training;
+six epochs per retraining (50 * 6 / 50), as a session of the paper's schedule would run ten."""
+
+
+def test_a_continuous_run_never_waits_keeps_its_queue_and_learns_as_labels_arrive(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    asked: list[tuple[int, int, int]] = []  # (env step, pending before, pairs asked)
+    trainers: list[Trainer] = []
+    ask = FeedbackLoop.ask
+
+    def watched_ask(self: FeedbackLoop, buffer, session, first, n=None):  # type: ignore[no-untyped-def]
+        ids = ask(self, buffer, session, first, n)
+        asked.append(
+            (trainers[0].progress.env_step, self.store.pending_count(self.run_id) - len(ids), len(ids))
+        )
+        return ids
+
+    def kept(*args: object) -> Trainer:
+        trainers.append(Trainer(*args))  # type: ignore[arg-type]
+        return trainers[-1]
+
+    monkeypatch.setattr(FeedbackLoop, "ask", watched_ask)
+    monkeypatch.setitem(TRAINERS, "sac", kept)
+    run_training(dataclasses.replace(TINY, run_dir=tmp_path), labeller_for)
+
+    schedule = Schedule.of(TINY)
+    assert asked[0][0] == TINY.seed_steps  # the first pairs come straight after the seed steps
+    for _, pending, n in asked:
+        assert pending < TINY.queue_min and pending + n <= TINY.queue_max
+        assert n > 0
+    with Store.open(tmp_path) as store:
+        run_id = store.runs()[0].id
+        answered = store.answered_pairs(run_id)
+        phases = [e.message for e in store.events(run_id, "phase")]
+        trained_on = [int(p.value) for p in store.metrics(run_id, "reward/labels")]
+        trained_at = [p.step for p in store.metrics(run_id, "reward/labels")]
+        assert store.pending_count(run_id) == 0
+    assert len(answered) == TINY.feedback
+    assert "waiting for labels" not in phases and phases[-1] == "done"
+    assert phases.index("learning") > phases.index("pre-training")
+    # Retrained every `retrain_every` labels (the scripted teacher answers at once), the last
+    # labels too; each training on more labels than the one before.
+    assert trained_on == sorted(set(trained_on)) and trained_on[-1] == TINY.feedback
+    assert all(b - a >= TINY.retrain_every or b == TINY.feedback for a, b in itertools.pairwise(trained_on))
+    assert max(trained_at) <= schedule.step_for(TINY.feedback - 1) + 100  # type: ignore[operator]
+    trainer = trainers[0]
+    p = trainer.progress
+    assert p.pretrained and p.relabel_next is None and p.labels_trained == TINY.feedback
+    # The relabelling passes finished: every transition carries the final model's reward.
+    b = trainer.buffer
+    assert (b.reward_version[: b.size] == p.sessions_trained).all()
+    mean, std = trainer.ensemble.predict(b.obs[: b.size], b.act[: b.size])
+    np.testing.assert_allclose(b.ext_reward[: b.size], mean, atol=1e-5)
+    np.testing.assert_allclose(b.int_reward[: b.size], std, atol=1e-5)
+    # And that model learnt the labels: it ranks the oracle's decisive pairs as the oracle did.
+    with Store.open(tmp_path) as store:
+        trainer.feedback.store = store  # the run closed its own
+        data = trainer.feedback.dataset()
+    assert data is not None
+    probs = trainer.ensemble.preference_probs(data.obs0, data.act0, data.obs1, data.act1).mean(0)
+    decisive = data.label != 0.5
+    agreement = ((probs[decisive] > 0.5) == (data.label[decisive] > 0.5)).mean()
+    assert agreement >= 0.8, agreement
+
+
+def test_a_continuous_run_killed_midway_resumes_without_waiting_or_asking_again(tmp_path: Path) -> None:
+    class Killed(Exception):
+        pass
+
+    def dies_at_half(config: TrainConfig, store: Store, run_id: str):  # type: ignore[no-untyped-def]
+        labeller = labeller_for(config, store, run_id)
+
+        def answer() -> None:
+            if store.count_labels(run_id) >= TINY.feedback // 2:
+                raise Killed
+            labeller()  # type: ignore[misc]
+
+        return answer
+
+    config = dataclasses.replace(TINY, run_dir=tmp_path)
+    with pytest.raises(Killed):
+        run_training(config, dies_at_half)
+    with Store.open(tmp_path) as store:
+        run_id = store.runs()[0].id
+        first = [(lq.query.id, lq.label.choice) for lq in store.labelled_queries(run_id)]
+        assert TINY.feedback // 2 <= len(first) < TINY.feedback
+    run_training(dataclasses.replace(config, resume=True), labeller_for)
+    with Store.open(tmp_path) as store:
+        labelled = [(lq.query.id, lq.label.choice) for lq in store.labelled_queries(run_id)]
+        assert store.get_run(run_id).status == "finished"  # type: ignore[union-attr]
+        phases = [e.message for e in store.events(run_id, "phase")]
+    assert labelled[: len(first)] == first and len(labelled) == TINY.feedback
+    assert len({query for query, _ in labelled}) == len(labelled)
+    assert "waiting for labels" not in phases
