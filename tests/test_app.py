@@ -167,6 +167,23 @@ def test_next_pairs_text_counts_steps_to_the_next_session() -> None:
     assert "with other labellers" in next_pairs_text(schedule, 33_000, 2, 150, 50.0, waiting=3)
 
 
+def test_next_pairs_text_of_the_continuous_schedule_tells_the_pace() -> None:
+    schedule = Schedule(
+        first_session=5000, interval=2500, steps=30_000, budget=200, session_size=50, kind="continuous",
+        first_query=1000, queue_min=4, queue_max=10, spend_by=0.5,
+    )  # fmt: skip
+    assert "seed steps" in next_pairs_text(schedule, 400, None, 0, None)
+    assert "being chosen now" in next_pairs_text(schedule, 1000, None, 0, 30.0)
+    held = next_pairs_text(schedule, env_step=8000, last_session=20, labels_used=105, steps_per_second=35.0)
+    assert held == (
+        "The labels are paced over the run (105 of 200 open now): the next pair comes after about "
+        "74 more environment steps (about 1 s)."
+    )
+    assert schedule.allowance(8000 + 74) > 105 >= schedule.allowance(8000 + 73)
+    assert "with other labellers" in next_pairs_text(schedule, 8000, 20, 100, 35.0, waiting=2)
+    assert "spent" in next_pairs_text(schedule, 20_000, 40, 200, 35.0)
+
+
 def test_steps_per_second_from_metric_timestamps() -> None:
     points = [
         Metric("r", step, "train/return", 0.0, f"2026-01-01T00:00:{s:02d}+00:00")
@@ -377,6 +394,21 @@ def test_open_queries_follow_claim_order_and_drop_answered_and_stale_ones(tmp_pa
         assert not store.session_closed("run", 1)
         store.close_session("run", 1)  # closed before its pairs were answered, and no session after it
         assert store.session_closed("run", 1) and feed.refresh() == []
+
+
+def test_open_queries_keep_every_open_session_of_the_continuous_schedule(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    with Store.open(tmp_path / "run") as store:
+        store.create_run("run", {})
+        seg = [store.add_segment("run", make_segment(rng)) for _ in range(3)]
+        store.add_queries("run", 0, [NewQuery(seg[0], seg[1], 1.0)])
+        store.add_queries("run", 1, [NewQuery(seg[1], seg[2], 5.0)])  # a later batch of one queue
+        feed = OpenQueries(store, "run")
+        assert [q.id for q in feed.refresh()] == [1, 2]  # the older batch first, as claim_next hands out
+        assert store.pending_count("run") == 2 and store.pending_count("run", 0) == 1
+        store.close_open_sessions("run")  # the run ended
+        assert feed.refresh() == [] and store.pending_count("run") == 0
+        assert store.claim_next("run", "tab") is None
 
 
 def test_clip_worker_keeps_the_next_pairs_rendered_ahead(tmp_path: Path, segments: list[Segment]) -> None:

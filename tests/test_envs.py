@@ -1,6 +1,8 @@
 import numpy as np
 import pytest
+import torch
 
+from rune.collect import EVAL_EPISODE, evaluate
 from rune.envs import GOALS, Goals, MetaWorldEnv, UnknownTaskError, check_task
 
 
@@ -84,3 +86,30 @@ def test_mt1_goals_show_the_goal_and_draw_among_fifty_variations() -> None:
 def test_unknown_goals_protocol_is_refused() -> None:
     with pytest.raises(ValueError, match="paper"):
         MetaWorldEnv("door-close-v3", seed=0, goals="random")  # type: ignore[arg-type]
+
+
+class _SwayingPolicy:
+    """A deterministic stand-in policy: its action follows the observation."""
+
+    device = torch.device("cpu")
+
+    def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        return torch.tanh(obs[:4] * 3.0)
+
+
+def test_evaluate_can_record_its_first_episode_exactly_without_changing_the_results() -> None:
+    with (
+        MetaWorldEnv("reach-v3", seed=3, max_episode_steps=40) as a,
+        MetaWorldEnv("reach-v3", seed=3, max_episode_steps=40) as b,
+    ):
+        plain = evaluate(_SwayingPolicy(), a, episodes=2)
+        recorded = evaluate(_SwayingPolicy(), b, episodes=2, record_first=True)
+        assert plain.first_episode is None
+        assert (plain.success_rate, plain.mean_return) == (recorded.success_rate, recorded.mean_return)
+        episode = recorded.first_episode
+        assert episode is not None and episode.length == 40 and episode.episode == EVAL_EPISODE
+        # Its physics states replay the episode: each step's stored observation comes back.
+        for t in (0, 17, 39):
+            previous = episode.physics[t - 1] if t else None
+            observed = b.observation_at(episode.task_state, episode.physics[t], previous)
+            np.testing.assert_allclose(observed, episode.obs[t], atol=1e-5)

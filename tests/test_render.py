@@ -31,6 +31,7 @@ from rune.render import (
     encode_pair,
     render_main,
     render_pair_clip,
+    render_segment_clip,
     select_backend,
     task_view,
 )
@@ -132,6 +133,19 @@ def test_frames_are_upright_and_not_mirrored(env: MetaWorldEnv, camera: str) -> 
     assert wood[SIZE // 2 :].mean() > 0.2 > 0.02 > wood[: SIZE // 2].mean()  # the table is below
     robot_columns = np.nonzero((r > 120) & (g < 60) & (b < 60))[1]
     assert robot_columns.mean() < 0.35 * SIZE  # the red arm stands on the left, as in MetaWorld's view
+
+
+def test_segment_clip_shows_every_strided_step_of_one_segment(
+    renderer: SegmentRenderer, segments: tuple[Segment, Segment], tmp_path: Path
+) -> None:
+    segment = segments[0]  # 12 steps: every 5th is steps 0, 5 and 10
+    decoded = decode_mp4(render_segment_clip(renderer, segment, stride=5, fps=10), tmp_path)
+    assert decoded.shape == (3, SIZE, SIZE, 3)
+    expected = renderer.render_segment(segment)[::5]
+    error = np.abs(decoded.astype(np.int16) - expected).mean(axis=(1, 2, 3))
+    assert error.max() < 6, error
+    with pytest.raises(ValueError, match="stride"):
+        render_segment_clip(renderer, segment, stride=0)
 
 
 def test_pair_clip_decodes_to_synchronised_captioned_halves(
