@@ -18,12 +18,14 @@ SITTING_RUN = TrainConfig(
     eval_every=2500,
     checkpoint_every=2500,
     threads=1,
+    threads_when_spent=2,
     show_eval=True,
 )
 """`rune serve`'s default run, sized for one person in one sitting on a laptop's two cores: pairs
 from the end of the 1k random seed steps, kept ready ahead of the person, 200 labels paced over
-the first three quarters of 30k steps, the reward model retrained every 10 labels; the trainer on
-one core, the clips on the other; each evaluation's first episode kept for the page to show."""
+the first 35% of 30k steps, the reward model retrained every 10 labels; the trainer on one core
+and the clips on the other while labels are asked, the trainer on both once the budget is spent;
+each evaluation's first episode kept for the page to show."""
 
 
 @dataclasses.dataclass(frozen=True)

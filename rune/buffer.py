@@ -107,6 +107,21 @@ class ReplayBuffer:
         """A uniform minibatch of stored transitions; `task_reward` puts the true reward in `ext_reward`."""
         return self.batch(rng.integers(0, self.size, size=batch_size), device, task_reward)
 
+    def sample_hybrid(
+        self, batch_size: int, rng: np.random.Generator, device: torch.device, recent: int, share: float
+    ) -> Batch:
+        """QPA's hybrid replay: `share` of the batch uniform over the `recent` newest transitions,
+        the rest uniform over the whole buffer (which holds the recent ones too)."""
+        n_recent = round(batch_size * share)
+        newest = self.newest_slots(min(recent, self.size))
+        idx = np.concatenate(
+            [
+                newest[rng.integers(0, len(newest), size=n_recent)],
+                rng.integers(0, self.size, size=batch_size - n_recent),
+            ]
+        )
+        return self.batch(idx, device)
+
     def batch(self, idx: np.ndarray, device: torch.device, task_reward: bool = False) -> Batch:
         """The transitions in slots `idx` as a minibatch on `device`."""
 

@@ -108,7 +108,7 @@ class TrainConfig:
     """`continuous`: most pairs waiting for a label at once (also the labels open from the start)."""
     retrain_every: int = 10
     """`continuous`: new labels between trainings of the reward model (warm-started)."""
-    spend_by: float = 0.5
+    spend_by: float = 0.35
     """`continuous`: fraction of the run's steps by which the whole budget is open to labelling;
     the budget opens evenly from the seed steps to there."""
     segment_length: int = 50
@@ -122,7 +122,29 @@ class TrainConfig:
     candidate_factor: int = 10
     """Candidate pairs scored per query asked."""
     candidate_episodes: int = 100
-    """Candidates come from this many most recent episodes."""
+    """Candidates come from this many most recent episodes (`policy-aligned`: `aligned_episodes`)."""
+    aligned_episodes: int = 30
+    """Recent episodes the `policy-aligned` selector and `hybrid_replay` draw from (QPA's MetaWorld
+    setting)."""
+    hybrid_replay: float = 0.0
+    """Share of each SAC batch drawn from the last `aligned_episodes` episodes while the label
+    budget lasts, the rest from the whole buffer (QPA: 0.5); 0: the whole buffer, uniformly."""
+    augment: Literal["none", "crop"] = "none"
+    """Reward-learning augmentation: `crop` trains each labelled pair, every batch, on a random
+    temporal crop of both segments with the label kept (SURF's temporal cropping)."""
+    crop_steps: int = 10
+    """`crop`: most steps a crop leaves out of a segment (its length is uniform in [H - this, H])."""
+    pseudo_labels: bool = False
+    """Also train the reward model on unlabelled pairs it is confident about, with its own hard
+    labels (SURF's semi-supervised learning). Pseudo-labels never reach the store or an export."""
+    pseudo_threshold: float = 0.99
+    """Confidence a member needs, max(P, 1 - P), for a pseudo-label (SURF's MetaWorld tau)."""
+    pseudo_ratio: int = 4
+    """Unlabelled pairs per labelled pair in each reward-training batch (SURF's mu)."""
+    pseudo_pool: int = 10
+    """Unlabelled pairs drawn into the pool per pair asked (SURF's inv_label_ratio)."""
+    pseudo_weight: float = 1.0
+    """Weight of the pseudo-label loss (SURF's lambda_u)."""
     reset_updates: int = 100
     """SAC gradient steps on the learned reward right after PEBBLE's critic reset, before the next
     environment step (B-Pref's `reset_update`)."""
@@ -162,6 +184,9 @@ class TrainConfig:
     """Torch device for the agent and the reward models."""
     threads: int = 0
     """Torch CPU threads; 0 keeps torch's default."""
+    threads_when_spent: int = 0
+    """Torch CPU threads once the label budget is spent and no clip needs rendering any more (the
+    app's renderer gives its core back); 0 keeps `threads`."""
     progress: bool = True
     """Show a progress bar."""
     sac: SACConfig = dataclasses.field(default_factory=SACConfig)
@@ -174,6 +199,10 @@ class TrainConfig:
         if self.algo == "ppo":
             return self.ppo.unsup_steps
         return self.seed_steps + self.unsup_steps
+
+    def query_episodes(self) -> int:
+        """Recent episodes query candidates come from: the `policy-aligned` window or `candidate_episodes`."""
+        return self.aligned_episodes if self.selector == "policy-aligned" else self.candidate_episodes
 
     def reward_update_epochs(self) -> int:
         """Most epochs of reward training per session (or retraining) for this run's algorithm.
@@ -232,6 +261,8 @@ def validate(config: TrainConfig) -> None:
         "eval-every": config.eval_every, "checkpoint-every": config.checkpoint_every,
         "candidate-episodes": config.candidate_episodes, "knn-k": config.knn_k,
         "queue-max": config.queue_max, "retrain-every": config.retrain_every,
+        "aligned-episodes": config.aligned_episodes, "pseudo-ratio": config.pseudo_ratio,
+        "pseudo-pool": config.pseudo_pool,
     }  # fmt: skip
     for name, value in positive.items():
         if value <= 0:
@@ -239,12 +270,14 @@ def validate(config: TrainConfig) -> None:
     counts = {
         "feedback": config.feedback, "seed-steps": config.seed_steps, "unsup-steps": config.unsup_steps,
         "eval-episodes": config.eval_episodes, "reset-updates": config.reset_updates,
+        "threads": config.threads, "threads-when-spent": config.threads_when_spent,
     }  # fmt: skip
     for name, value in counts.items():
         if value < 0:
             raise ConfigError(f"--{name} must not be negative, got {value}")
     if config.schedule == "continuous":
         _validate_continuous(config)
+    _validate_fewer_labels(config)
     if config.algo == "sac" and config.seed_steps < config.sac.sizes.batch_size:
         raise ConfigError(f"--seed-steps must be at least the SAC batch size ({config.sac.sizes.batch_size})")
     if config.algo == "ppo":
@@ -261,6 +294,23 @@ def validate(config: TrainConfig) -> None:
 
     if config.selector not in SELECTORS:
         raise ConfigError(f"unknown --selector {config.selector!r}: choose one of {', '.join(SELECTORS)}")
+
+
+def _validate_fewer_labels(config: TrainConfig) -> None:
+    """The checks of QPA's and SURF's options."""
+    if not 0 <= config.hybrid_replay <= 1:
+        raise ConfigError(f"--hybrid-replay must lie in [0, 1], got {config.hybrid_replay}")
+    if config.hybrid_replay > 0 and config.algo != "sac":
+        raise ConfigError("--hybrid-replay mixes SAC's batches: it needs --algo sac")
+    if config.augment == "crop" and not 0 <= config.crop_steps < config.segment_length:
+        raise ConfigError(
+            f"--crop-steps must lie in [0, --segment-length), got {config.crop_steps} "
+            f"(segments of {config.segment_length})"
+        )
+    if not 0.5 < config.pseudo_threshold <= 1:
+        raise ConfigError(f"--pseudo-threshold must lie in (0.5, 1], got {config.pseudo_threshold}")
+    if config.pseudo_weight < 0:
+        raise ConfigError(f"--pseudo-weight must not be negative, got {config.pseudo_weight}")
 
 
 def _validate_continuous(config: TrainConfig) -> None:

@@ -14,13 +14,16 @@ import numpy as np
 from rune import metrics
 from rune.buffer import ReplayBuffer
 from rune.config import TrainConfig
-from rune.reward_model import RewardEnsemble, RewardTrainStats, TrainingPairs
-from rune.selectors import make_selector, sample_candidates, selector_for_session
+from rune.reward_model import PseudoLabels, RewardEnsemble, RewardTrainStats, TemporalCrop, TrainingPairs
+from rune.selectors import CandidatePairs, make_selector, sample_candidates, selector_for_session
 from rune.store import Store
 from rune.types import Segment
 
 WAIT_POLL_SECONDS = 0.2
 """How often a session waiting for people checks the store for new labels."""
+PSEUDO_POOL_LIMIT = 20_000
+"""Most unlabelled pairs kept for `--pseudo-labels` (the newest; about 0.35 GB of MetaWorld
+segments). SURF keeps up to 500k, but its runs ask for 10k labels."""
 
 
 class FeedbackLoop:
@@ -38,6 +41,9 @@ class FeedbackLoop:
         self.config, self.store, self.run_id = config, store, run_id
         self.ensemble, self.rng, self.labeller = ensemble, rng, labeller
         self._segments: dict[int, Segment] = {}
+        self._unlabelled: list[CandidatePairs] = []
+        """`--pseudo-labels`' pool, in memory only: it is never stored, so no export can hold a
+        pseudo-label (a resumed run starts a new pool)."""
 
     def labels_used(self) -> int:
         """Labels that count against the budget: every answer but a skip."""
@@ -55,13 +61,15 @@ class FeedbackLoop:
         """
         c = self.config
         n = min(c.session_size if n is None else n, self.budget_left())
-        starts = buffer.segment_starts(c.segment_length, c.candidate_episodes)
+        starts = buffer.segment_starts(c.segment_length, c.query_episodes())
         if n == 0 or len(starts) < 2:
             return []
         pool = c.candidate_factor * (max(n, c.queue_max) if c.schedule == "continuous" else n)
         candidates = sample_candidates(buffer.obs, buffer.act, starts, c.segment_length, pool, self.rng)
         selector = make_selector(selector_for_session(c.selector, 0 if first else session))
         chosen = selector.select(candidates, n, self.ensemble, self.rng)
+        if c.pseudo_labels:
+            self._draw_unlabelled(buffer, starts, c.pseudo_pool * len(chosen.indices))
         rows = []
         for i, score, mean_pref, disagreement in zip(
             chosen.indices, chosen.scores, chosen.mean_pref, chosen.disagreement, strict=True
@@ -72,6 +80,31 @@ class FeedbackLoop:
             ]
             rows.append((ids[0], ids[1], float(score), float(mean_pref), float(disagreement)))
         return self.store.add_queries(self.run_id, session, rows)
+
+    def _draw_unlabelled(self, buffer: ReplayBuffer, starts: np.ndarray, n: int) -> None:
+        """Add `n` uniform pairs of the query window to the unlabelled pool (SURF: 10 per query)."""
+        c = self.config
+        self._unlabelled.append(
+            sample_candidates(buffer.obs, buffer.act, starts, c.segment_length, n, self.rng)
+        )
+        while sum(len(p) for p in self._unlabelled) > PSEUDO_POOL_LIMIT and len(self._unlabelled) > 1:
+            self._unlabelled.pop(0)
+
+    def unlabelled(self) -> PseudoLabels | None:
+        """The unlabelled pool, ready for the reward model (None without `--pseudo-labels`)."""
+        c = self.config
+        if not c.pseudo_labels or not self._unlabelled:
+            return None
+        pool = self._unlabelled
+        return PseudoLabels(
+            obs0=np.concatenate([p.obs0 for p in pool]),
+            act0=np.concatenate([p.act0 for p in pool]),
+            obs1=np.concatenate([p.obs1 for p in pool]),
+            act1=np.concatenate([p.act1 for p in pool]),
+            threshold=c.pseudo_threshold,
+            ratio=c.pseudo_ratio,
+            weight=c.pseudo_weight,
+        )
 
     def wait(self, session: int, heartbeat: Callable[[], None]) -> None:
         """Return once every query of `session` is answered (or the label timeout passes)."""
@@ -112,7 +145,13 @@ class FeedbackLoop:
             return None
         c = self.config
         return self.ensemble.train(
-            data, c.reward_update_epochs(), c.reward_batch_size, c.reward_accuracy_stop, rng=self.rng
+            data,
+            c.reward_update_epochs(),
+            c.reward_batch_size,
+            c.reward_accuracy_stop,
+            rng=self.rng,
+            crop=TemporalCrop(c.crop_steps) if c.augment == "crop" else None,
+            unlabelled=self.unlabelled(),
         )
 
     def relabel(self, buffer: ReplayBuffer, version: int) -> None:
@@ -139,4 +178,6 @@ def reward_metrics(stats: RewardTrainStats) -> dict[str, float]:
         metrics.REWARD_LABELS: float(stats.n_labels),
     }
     values.update({metrics.reward_member_accuracy(i): float(a) for i, a in enumerate(stats.accuracy)})
+    if stats.pseudo_confident is not None:
+        values[metrics.REWARD_PSEUDO_CONFIDENT] = stats.pseudo_confident
     return values

@@ -38,6 +38,8 @@ REWARD_EPOCHS = "reward/epochs"
 """Epochs a reward training ran."""
 REWARD_LABELS = "reward/labels"
 """Labels a reward training learned from."""
+REWARD_PSEUDO_CONFIDENT = "reward/pseudo_confident"
+"""With `--pseudo-labels`: the share of drawn unlabelled pairs confident enough to be pseudo-labelled."""
 
 
 def episode_metrics(true_return: float, success: bool) -> dict[str, float]:

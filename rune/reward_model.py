@@ -98,6 +98,9 @@ class RewardTrainStats:
     """Epochs run: the number asked for, or fewer after an early stop."""
     n_labels: int
     """Size of the labelled set."""
+    pseudo_confident: float | None = None
+    """With pseudo-labels: the share of drawn unlabelled pairs confident enough to count, over the
+    last epoch (mean over members); None without."""
 
 
 def preference_probability(returns0: torch.Tensor, returns1: torch.Tensor) -> torch.Tensor:
@@ -118,6 +121,90 @@ def bradley_terry_loss(returns0: torch.Tensor, returns1: torch.Tensor, labels: t
     """
     logits = returns1 - returns0
     return F.binary_cross_entropy_with_logits(logits, labels.expand_as(logits), reduction="none").mean(-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class TemporalCrop:
+    """SURF's temporal cropping (Park et al. 2022): each pair is trained on a random crop of both
+    segments, the label kept, a fresh crop for every member and every minibatch.
+
+    The crop length is shared by the pair's two segments and uniform in `[H - max_cut, H]`; each
+    segment gets its own start. SURF stores segments `H + 10` steps long and crops `H +- 5` out of
+    them, so its crops may also reach 5 steps past the labelled ones; a store holds only the
+    labelled `H` steps, so here crops stay inside the segment (QPA's cropping for DMC does the
+    same, with lengths in [H - 15, H - 5] and 20 copies of each pair).
+    """
+
+    max_cut: int
+    """Most steps a crop leaves out of a segment."""
+
+    def masks(self, shape: tuple[int, ...], length: int, rng: np.random.Generator) -> np.ndarray:
+        """0/1 step masks, `shape + (2, length)` float32: one crop per pair, one window per segment."""
+        if not 0 <= self.max_cut < length:
+            raise ValueError(f"a crop may leave out 0 to {length - 1} of {length} steps, not {self.max_cut}")
+        kept = rng.integers(length - self.max_cut, length + 1, size=shape)[..., None]
+        starts = rng.integers(0, length - kept + 1, size=(*shape, 2))
+        steps = np.arange(length)
+        return ((steps >= starts[..., None]) & (steps < (starts + kept)[..., None])).astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class PseudoLabels:
+    """SURF's semi-supervised reward learning: unlabelled pairs the members are confident about,
+    with each member's own hard label, added to every minibatch.
+
+    As in SURF's reference, for each member: P = its Bradley-Terry preference on the uncropped
+    pair (no gradient); the pair counts where max(P, 1 - P) >= `threshold`, with the label
+    `P > 0.5`; the loss is `weight * mean(mask * cross-entropy)` over all `ratio * batch` drawn
+    pairs (FixMatch's normalisation), on a crop of the pair when cropping is on. SURF cycles
+    through a shuffled pool; here each member draws its pairs uniformly with replacement.
+    """
+
+    obs0: np.ndarray
+    """Observations of the left segments, (U, H, obs_dim) float32."""
+    act0: np.ndarray
+    """Actions of the left segments, (U, H, act_dim) float32."""
+    obs1: np.ndarray
+    """Observations of the right segments, (U, H, obs_dim) float32."""
+    act1: np.ndarray
+    """Actions of the right segments, (U, H, act_dim) float32."""
+    threshold: float = 0.99
+    """A member's confidence needed for a pseudo-label (SURF's tau for MetaWorld)."""
+    ratio: int = 4
+    """Unlabelled pairs per labelled pair in a minibatch (SURF's mu)."""
+    weight: float = 1.0
+    """Weight of the pseudo-label loss (SURF's lambda_u)."""
+
+    def __post_init__(self) -> None:
+        check_array("obs0", self.obs0, 3, np.float32)
+        check_array("act0", self.act0, 3, np.float32, shape=self.obs0.shape[:2])
+        check_array("obs1", self.obs1, 3, np.float32, shape=self.obs0.shape)
+        check_array("act1", self.act1, 3, np.float32, shape=self.act0.shape)
+
+    def __len__(self) -> int:
+        return len(self.obs0)
+
+
+def pseudo_label_loss(
+    confident_returns: tuple[torch.Tensor, torch.Tensor],
+    trained_returns: tuple[torch.Tensor, torch.Tensor],
+    threshold: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per member, the masked pseudo-label cross-entropy and the share of pairs that were confident.
+
+    Args:
+        confident_returns: (returns0, returns1), each (M, U), on which the labels are decided
+            (uncropped, without gradient).
+        trained_returns: (returns0, returns1), each (M, U), that the loss trains (maybe cropped).
+        threshold: The confidence a pair needs.
+    """
+    with torch.no_grad():
+        p = preference_probability(*confident_returns)
+        mask = (torch.maximum(p, 1 - p) >= threshold).float()
+        hard = (p > 0.5).float()
+    logits = trained_returns[1] - trained_returns[0]
+    loss = F.binary_cross_entropy_with_logits(logits, hard, reduction="none")
+    return (loss * mask).mean(-1), mask.mean(-1)
 
 
 def member_permutations(n_members: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -192,6 +279,39 @@ def _repeat_members(param: torch.Tensor, split: int) -> torch.Tensor:
     return param if split == 1 else param.repeat_interleave(split, dim=0)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Pairs:
+    """Pairs as tensors (N, 2, H, dim), so one gather and one forward pass serve both sides."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+
+    @classmethod
+    def of(
+        cls, ensemble: RewardEnsemble, obs0: np.ndarray, act0: np.ndarray, obs1: np.ndarray, act1: np.ndarray
+    ) -> _Pairs:
+        t = ensemble._tensor
+        return cls(torch.stack([t(obs0), t(obs1)], dim=1), torch.stack([t(act0), t(act1)], dim=1))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Extras:
+    """What a training adds to the plain Bradley-Terry fit: crops and pseudo-labelled pairs."""
+
+    crop: TemporalCrop | None
+    pseudo: PseudoLabels | None
+    pool: _Pairs | None
+    rng: np.random.Generator
+
+    def crop_mask(
+        self, ensemble: RewardEnsemble, shape: tuple[int, ...], pairs: _Pairs
+    ) -> torch.Tensor | None:
+        """Step masks (shape, 2, H) of fresh crops, or None without cropping."""
+        if self.crop is None:
+            return None
+        return ensemble._tensor(self.crop.masks(tuple(shape), pairs.obs.shape[2], self.rng))
+
+
 class RewardEnsemble:
     """The learned reward: an ensemble of MLPs (obs, act) -> r in (-1, 1), with its optimiser.
 
@@ -233,10 +353,16 @@ class RewardEnsemble:
         x = torch.cat([obs, act], dim=-1)
         return self.net(x.reshape(-1, x.shape[-1])).reshape(self.n_members, *x.shape[:-1])
 
-    def _member_returns(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """Segment returns, a batch per member: (M, ..., H, obs_dim), (M, ..., H, act_dim) -> (M, ...)."""
+    def _member_returns(
+        self, obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Segment returns, a batch per member: (M, ..., H, obs_dim), (M, ..., H, act_dim) -> (M, ...).
+
+        `mask`, (M, ..., H), keeps only some steps of each segment (a temporal crop).
+        """
         x = torch.cat([obs, act], dim=-1)
-        return self.net(x.reshape(self.n_members, -1, x.shape[-1])).reshape(x.shape[:-1]).sum(-1)
+        rewards = self.net(x.reshape(self.n_members, -1, x.shape[-1])).reshape(x.shape[:-1])
+        return (rewards if mask is None else rewards * mask).sum(-1)
 
     @torch.inference_mode()
     def predict(
@@ -292,6 +418,8 @@ class RewardEnsemble:
         accuracy_stop: float = 0.97,
         *,
         rng: np.random.Generator,
+        crop: TemporalCrop | None = None,
+        unlabelled: PseudoLabels | None = None,
     ) -> RewardTrainStats:
         """Fit every member to the labelled set, each member with its own shuffling of it.
 
@@ -301,42 +429,65 @@ class RewardEnsemble:
             batch_size: Pairs per minibatch per member.
             accuracy_stop: Stop after an epoch whose training accuracy, averaged over members,
                 reaches this (B-Pref's 0.97).
-            rng: Draws each member's order of the labelled set every epoch.
+            rng: Draws each member's order of the labelled set every epoch (and the crops and
+                unlabelled pairs).
+            crop: Train on temporal crops of the pairs (SURF); None trains on whole segments.
+            unlabelled: Pairs to pseudo-label (SURF); None or empty: labelled pairs only.
         """
         n = len(dataset.label)
         if n == 0:
             raise ValueError("cannot train on an empty labelled set")
-        # Pairs as (N, 2, H, dim), so one gather and one forward pass serve both sides.
-        obs = torch.stack([self._tensor(dataset.obs0), self._tensor(dataset.obs1)], dim=1)
-        act = torch.stack([self._tensor(dataset.act0), self._tensor(dataset.act1)], dim=1)
+        labelled = _Pairs.of(self, dataset.obs0, dataset.act0, dataset.obs1, dataset.act1)
         labels = self._tensor(dataset.label)
+        pool = None if unlabelled is None or len(unlabelled) == 0 else unlabelled
+        extra = _Extras(
+            crop=crop,
+            pseudo=pool,
+            pool=None if pool is None else _Pairs.of(self, pool.obs0, pool.act0, pool.obs1, pool.act1),
+            rng=rng,
+        )
         loss, accuracy = np.full(self.n_members, np.nan), np.full(self.n_members, np.nan)
+        confident = np.full(self.n_members, np.nan)
         run = 0
         while run < epochs:
             order = torch.from_numpy(member_permutations(self.n_members, n, rng)).to(self.device)
-            loss, accuracy = self._train_epoch(obs, act, labels, order, batch_size)
+            loss, accuracy, confident = self._train_epoch(labelled, labels, order, batch_size, extra)
             run += 1
             if np.mean(accuracy) >= accuracy_stop:
                 break
         return RewardTrainStats(
-            loss=tuple(loss.tolist()), accuracy=tuple(accuracy.tolist()), epochs=run, n_labels=n
+            loss=tuple(loss.tolist()),
+            accuracy=tuple(accuracy.tolist()),
+            epochs=run,
+            n_labels=n,
+            pseudo_confident=float(np.mean(confident)) if pool is not None else None,
         )
 
     def _train_epoch(
-        self, obs: torch.Tensor, act: torch.Tensor, labels: torch.Tensor, order: torch.Tensor, batch_size: int
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """One pass over the pairs in each member's `order`, (members, N): per-member loss and accuracy."""
+        self, pairs: _Pairs, labels: torch.Tensor, order: torch.Tensor, batch_size: int, extra: _Extras
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One pass over the pairs in each member's `order`, (members, N): per-member loss, accuracy
+        and share of confident unlabelled pairs (NaN without any)."""
         n = order.shape[1]
         loss_sum = torch.zeros(self.n_members, device=self.device)
         correct = torch.zeros(self.n_members, dtype=torch.int64, device=self.device)
         decisive = torch.zeros(self.n_members, dtype=torch.int64, device=self.device)
+        confident, batches = torch.zeros(self.n_members, device=self.device), 0
         for start in range(0, n, batch_size):
             index = order[:, start : start + batch_size]
-            returns = self._member_returns(obs[index], act[index])
+            returns = self._member_returns(
+                pairs.obs[index], pairs.act[index], extra.crop_mask(self, index.shape, pairs)
+            )
             returns0, returns1, target = returns[..., 0], returns[..., 1], labels[index]
             member_loss = bradley_terry_loss(returns0, returns1, target)
+            total = member_loss.sum()
+            if extra.pool is not None and extra.pseudo is not None:
+                pseudo_loss, confident_share = self._pseudo_loss(extra, index.shape[1])
+                total = total + extra.pseudo.weight * pseudo_loss.sum()
+                confident += confident_share
+            batches += 1
             self.optimizer.zero_grad(set_to_none=True)
-            member_loss.sum().backward()
+            total.backward()
             self.optimizer.step()
             with torch.no_grad():
                 is_decisive = target != 0.5
@@ -345,7 +496,25 @@ class RewardEnsemble:
                 decisive += is_decisive.sum(-1)
         with np.errstate(invalid="ignore"):  # 0 / 0 when every label is `equal`: NaN, as documented
             accuracy = correct.cpu().numpy() / decisive.cpu().numpy()
-        return loss_sum.cpu().numpy().astype(np.float64) / n, accuracy
+        shares = (
+            confident.cpu().numpy() / batches if extra.pool is not None else np.full(self.n_members, np.nan)
+        )
+        return loss_sum.cpu().numpy().astype(np.float64) / n, accuracy, shares
+
+    def _pseudo_loss(self, extra: _Extras, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each member's pseudo-label loss on `ratio * batch` unlabelled pairs it draws, and the
+        share of them it was confident about."""
+        assert extra.pool is not None and extra.pseudo is not None
+        pool = extra.pool
+        draw = extra.rng.integers(0, len(pool.obs), size=(self.n_members, extra.pseudo.ratio * batch))
+        index = torch.from_numpy(draw).to(self.device)
+        obs, act = pool.obs[index], pool.act[index]
+        with torch.no_grad():
+            whole = self._member_returns(obs, act)
+        trained = self._member_returns(obs, act, extra.crop_mask(self, index.shape, pool))
+        return pseudo_label_loss(
+            (whole[..., 0], whole[..., 1]), (trained[..., 0], trained[..., 1]), extra.pseudo.threshold
+        )
 
     # torch's state dicts hold the live tensors, and `Optimizer.load_state_dict` adopts the tensors
     # it is given: without the copies below, a checkpoint held in memory would change as training

@@ -220,8 +220,22 @@ class TopScoreSelector:
         return _selected(indices, scores[indices], probs[:, indices])
 
 
+class PolicyAlignedSelector(UniformSelector):
+    """`policy-aligned` (QPA, Hu et al. 2024): uniform among segments of the policy's own recent
+    behaviour, the last `--aligned-episodes` episodes rather than the last `--candidate-episodes`.
+
+    QPA's reference keeps a FIFO of the last N complete episodes (30 on drawer-open and
+    door-unlock, 60 on door-open) and draws each segment of a pair from an independent episode
+    and offset, with no scoring. Here the window is chosen by `FeedbackLoop.ask` (it knows the
+    run's options) and the pairs come from `sample_candidates` as for every selector: segments
+    of two different starts, so a pair never compares a segment with itself, and the episode in
+    progress may contribute (QPA leaves it out).
+    """
+
+
 SELECTORS: dict[str, QuerySelector] = {
     "uniform": UniformSelector(),
+    "policy-aligned": PolicyAlignedSelector(),
     "disagreement": TopScoreSelector(disagreement_score),
     "entropy": TopScoreSelector(entropy_score),
     "entropy-of-mean": TopScoreSelector(entropy_of_mean_score),

@@ -38,7 +38,7 @@ from rune.metrics import MetricsLog
 from rune.reward_model import RewardEnsemble
 from rune.rundir import RunDir, RunLockedError, config_record
 from rune.runtime import retain_freed_memory
-from rune.sac import SAC
+from rune.sac import SAC, Batch
 from rune.schedule import Schedule
 from rune.store import Store, StoreError
 
@@ -173,6 +173,8 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.asks_labels = config.method != "task-reward"
         self.continuous = self.asks_labels and self.schedule.continuous
         self.next_check = 0
+        self.labels_remain = True
+        """Whether the budget had labels left at the last look (hybrid replay stops once it has none)."""
 
     # What each algorithm supplies.
 
@@ -258,6 +260,13 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         """
         p, c = self.progress, self.config
         used = self.feedback.labels_used()
+        self.labels_remain = used < c.feedback
+        if (
+            not self.labels_remain
+            and c.threads_when_spent
+            and torch.get_num_threads() != c.threads_when_spent
+        ):
+            torch.set_num_threads(c.threads_when_spent)  # nothing is left to render
         n = self.schedule.to_ask(p.env_step, used, self.store.pending_count(self.run_id))
         if n > 0 and self.feedback.ask(self.buffer, p.session, first=p.sessions_trained == 0, n=n):
             p.session += 1
@@ -404,6 +413,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         stats = self.feedback.train_reward()
         self.store.close_session(self.run_id, session)
         self.progress.awaiting = None
+        self.labels_remain = self.feedback.budget_left() > 0
         if stats is None:  # every answer was a skip: nothing to learn from yet
             return
         self.progress.sessions_trained += 1  # the reward model's version from here on
@@ -498,10 +508,20 @@ class Trainer(RunLoop[SAC]):
                 self.buffer, p.sessions_trained, p.relabel_next, RELABEL_CHUNK
             )
         self.feedback.label_new(self.buffer, version=p.sessions_trained)
-        batch = self.buffer.sample(self.config.sac.sizes.batch_size, self.rng, self.device)
+        batch = self.sample_batch()
         self.intrinsic.observe(batch)
         batch = dataclasses.replace(batch, int_reward=self.intrinsic.bonus(batch))
         self.agent.update(batch, beta=self.beta(self.progress.env_step))
+
+    def sample_batch(self) -> Batch:
+        """SAC's minibatch: uniform over the buffer, or QPA's hybrid of recent and all transitions
+        while the label budget lasts (QPA's reference returns to uniform once it is spent)."""
+        c = self.config
+        size = c.sac.sizes.batch_size
+        if c.hybrid_replay > 0 and self.labels_remain:
+            recent = c.aligned_episodes * c.max_episode_steps
+            return self.buffer.sample_hybrid(size, self.rng, self.device, recent, c.hybrid_replay)
+        return self.buffer.sample(size, self.rng, self.device)
 
     def task_reward_step(self) -> None:
         """SAC on the environment's own reward: the `task-reward` upper bound."""
