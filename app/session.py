@@ -287,7 +287,7 @@ class LabellingSession:
         if self._annotator is None or not self._run.human or self._away:
             return
         snapshot = self._snapshot
-        if self._lease_left() <= 0:
+        if self._current is not None and self._lease_left() <= 0:  # idle with nothing shown is not away
             self._step_away()
         elif self._current is None and snapshot.run_id == self._run.run_id and snapshot.session_waiting:
             self._advance()
@@ -354,9 +354,11 @@ class LabellingSession:
 
     def _step_away(self) -> None:
         """Nobody interacted for the lease time: give the pair back now and wait for the person."""
+        held = self._current is not None
         self._release()  # its lease ends now anyway; say so to the queue at once
         self._away, self._current, self._shown_at = True, None, None
-        text = f"Nothing was chosen for {_minutes(self.lease_seconds)}, so your pair went back to the others."
+        text = f"Nothing was chosen for {_minutes(self.lease_seconds)}"
+        text += ", so your pair went back to the others." if held else "; new pairs are waiting."
         self._screen = Screen(None, None, text, answerable=False, away=True)
 
     def _release(self) -> None:

@@ -116,9 +116,9 @@ class TrainConfig:
     ensemble_size: int = 3
     """Members of the reward-model ensemble."""
     selector: str = "disagreement"
-    """Query selection: uniform, disagreement, entropy (B-Pref's: the members' mean entropy) or
-    entropy-of-mean (the entropy of the ensemble's mean preference); the first session is always
-    uniform."""
+    """Query selection: uniform, disagreement, entropy (B-Pref's: the members' mean entropy),
+    entropy-of-mean (the entropy of the ensemble's mean preference) or policy-aligned (QPA's:
+    uniform over the last `aligned_episodes` episodes); the first session is always uniform."""
     candidate_factor: int = 10
     """Candidate pairs scored per query asked."""
     candidate_episodes: int = 100

@@ -261,12 +261,8 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         p, c = self.progress, self.config
         used = self.feedback.labels_used()
         self.labels_remain = used < c.feedback
-        if (
-            not self.labels_remain
-            and c.threads_when_spent
-            and torch.get_num_threads() != c.threads_when_spent
-        ):
-            torch.set_num_threads(c.threads_when_spent)  # nothing is left to render
+        if not self.labels_remain:
+            self.take_the_freed_cores()
         n = self.schedule.to_ask(p.env_step, used, self.store.pending_count(self.run_id))
         if n > 0 and self.feedback.ask(self.buffer, p.session, first=p.sessions_trained == 0, n=n):
             p.session += 1
@@ -278,6 +274,12 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         if not p.pretrained and p.sessions_trained > 0 and p.env_step >= self.schedule.first_session:
             self.learned_from_session(first=True)
             p.pretrained = True
+
+    def take_the_freed_cores(self) -> None:
+        """With the budget spent nothing is left to render: train on `threads_when_spent` threads."""
+        wanted = self.config.threads_when_spent
+        if wanted and torch.get_num_threads() != wanted:
+            torch.set_num_threads(wanted)
 
     def retrain(self) -> None:
         """`continuous`: train the ensemble (warm) on every label so far; then relabel the buffer a

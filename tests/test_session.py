@@ -242,6 +242,22 @@ def test_an_idle_session_gives_its_pair_back_after_the_lease_time(run: ActiveRun
     assert tab.resume() is None  # not away
 
 
+def test_a_tab_with_nothing_to_label_is_not_sent_away_until_a_pair_comes(run: ActiveRun) -> None:
+    clock = Clock()
+    tab = session(run, "tab-1", clock)
+    tab.start("ada")
+    for _ in range(3):  # every pair of the run answered: nothing is left to show
+        clock.advance(LOOK)
+        tab.choose("left")
+    clock.advance(LEASE * 2)  # the budget is spent and the person watches the learning curves
+    tab.tick(waiting(run, count=0))
+    assert not tab.away
+    run.store.add_queries(run.run_id, 1, [(1, 2, 1.0, 0.5, 0.0)])  # a new pair after a long idle
+    away = shown(tab.tick(waiting(run)))
+    assert away.away and away.notice == "Nothing was chosen for 5 minutes; new pairs are waiting."
+    assert held(tab.resume()) == 4
+
+
 def test_a_pair_counts_from_when_its_clip_is_on_screen(run: ActiveRun) -> None:
     clock, clips = Clock(), Clips(ready=False)
     tab = session(run, "tab-1", clock, clips)
