@@ -197,7 +197,7 @@ def summary(results: list[SeedResult], look: float, options: list[str]) -> str:
         return f"{a.mean():.2f} ± {a.std(ddof=1):.2f}" if len(a) > 1 else f"{a.mean():.2f}"
 
     lines = [
-        f"`rune serve {' '.join(options)}` labelled in Chromium by the oracle after {look:g} s a pair.",
+        f"`{' '.join(['rune serve', *options])}` labelled in Chromium by the oracle after {look:g} s a pair.",
         "",
         "| seed | URL to first pair (s) | no-pair share | labels | steps/s while labelling | wall time (min)"
         " | final success (last 3 evals) | evaluations |",

@@ -366,7 +366,8 @@ def test_teacher_flags_keep_their_names_beside_the_nested_ones() -> None:
     args = ["--teacher", "noisy", "--teacher-beta", "2", "--teacher.eps", "0.1"]
     assert tyro.cli(TrainConfig, args=args).teacher == TeacherConfig("noisy", beta=2.0, eps=0.1)
     serve = tyro.cli(ServeConfig, args=["--teacher", "oracle"])
-    assert serve.train.teacher.name == "oracle" and serve.train.feedback == 500
+    assert serve.train.teacher.name == "oracle" and serve.train.feedback == 200
+    assert serve.train.schedule == "continuous" and tyro.cli(TrainConfig, args=[]).schedule == "sessions"
 
 
 # The clip worker's queue.
