@@ -312,6 +312,18 @@ SPEEDS = {"0.5x": 0.5, "1x": 1.0, "2x": 2.0}
 """Playback speeds offered, by button label."""
 
 
+def _media(clip: bytes, css_class: str, alt: str, video_attributes: str = "") -> tuple[str, bool]:
+    """A clip inline as a data URI: a looping, muted, autoplaying `<video>` (with
+    `video_attributes`), or an `<img>` for a GIF; and whether it is a video."""
+    fmt = clip_format(clip) or "mp4"
+    source = f"data:{MIME_TYPES[fmt]};base64,{base64.b64encode(clip).decode('ascii')}"
+    style = "width:100%;display:block;border-radius:6px;background:#111"
+    if fmt == "gif":
+        return f'<img class="{css_class}" src="{source}" alt="{alt}" style="{style}">', False
+    attributes = " ".join(filter(None, ["autoplay loop muted playsinline", video_attributes]))
+    return f'<video class="{css_class}" src="{source}" {attributes} style="{style}"></video>', True
+
+
 def clip_html(query_id: int, clip: bytes, speed: float, nonce: int) -> str:
     """A pair's clip inline as a data URI: a looping, muted, autoplaying `<video>` at `speed`.
 
@@ -320,17 +332,9 @@ def clip_html(query_id: int, clip: bytes, speed: float, nonce: int) -> str:
     builds a new element and the clip restarts (replay). A GIF (the renderer's fallback when
     ffmpeg cannot write H.264) shows as an image, at its own speed.
     """
-    fmt = clip_format(clip) or "mp4"
-    source = f"data:{MIME_TYPES[fmt]};base64,{base64.b64encode(clip).decode('ascii')}"
-    style = "width:100%;display:block;border-radius:6px;background:#111"
-    if fmt == "gif":
-        media, speed_note = f'<img class="rune-clip" src="{source}" alt="the pair" style="{style}">', ""
-    else:
-        media = (
-            f'<video class="rune-clip" src="{source}" autoplay loop muted playsinline disablepictureinpicture'
-            f' onloadedmetadata="this.playbackRate={speed:g}" style="{style}"></video>'
-        )
-        speed_note = f"playing at {speed:g}x"
+    video = f'disablepictureinpicture onloadedmetadata="this.playbackRate={speed:g}"'
+    media, is_video = _media(clip, "rune-clip", "the pair", video)
+    speed_note = f"playing at {speed:g}x" if is_video else ""
     note_style = "text-align:center;color:#868e96;font-size:0.85em;margin-top:2px"
     return (
         f'<div class="rune-pair" data-query-id="{query_id}" data-nonce="{nonce}">{media}'
@@ -340,14 +344,7 @@ def clip_html(query_id: int, clip: bytes, speed: float, nonce: int) -> str:
 
 def eval_clip_html(clip: EvalClip) -> str:
     """The latest evaluation episode as a looping, muted `<video>` (or GIF) with a caption."""
-    fmt = clip_format(clip.clip) or "mp4"
-    source = f"data:{MIME_TYPES[fmt]};base64,{base64.b64encode(clip.clip).decode('ascii')}"
-    style = "width:100%;display:block;border-radius:6px;background:#111"
-    if fmt == "gif":
-        media = f'<img class="rune-eval" src="{source}" alt="the latest evaluation" style="{style}">'
-    else:
-        attributes = "autoplay loop muted playsinline"
-        media = f'<video class="rune-eval" src="{source}" {attributes} style="{style}"></video>'
+    media, _ = _media(clip.clip, "rune-eval", "the latest evaluation")
     outcome = "solved the task" if clip.solved else "did not solve the task"
     note = f"evaluation at step {clip.env_step:,}: {outcome} (shown at {EVAL_STRIDE}x)"
     note_style = "color:#868e96;font-size:0.85em;margin-top:2px"

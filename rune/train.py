@@ -35,7 +35,7 @@ from rune.feedback import FeedbackLoop, reward_metrics
 from rune.files import atomic_write
 from rune.intrinsic import ExponentialDecay, IntrinsicReward, StateEntropyReward, make_intrinsic
 from rune.metrics import MetricsLog
-from rune.reward_model import RewardEnsemble
+from rune.reward_model import RewardEnsemble, RewardTrainStats
 from rune.rundir import RunDir, RunLockedError, config_record
 from rune.runtime import retain_freed_memory
 from rune.sac import SAC, Batch
@@ -284,15 +284,12 @@ class RunLoop(abc.ABC, Generic[AgentT]):
     def retrain(self) -> None:
         """`continuous`: train the ensemble (warm) on every label so far; then relabel the buffer a
         chunk per step."""
-        p = self.progress
         stats = self.feedback.train_reward()
         if stats is None:
             return
-        p.sessions_trained += 1
-        p.labels_trained = stats.n_labels
-        self.metrics.log(p.env_step, reward_metrics(stats))
-        if p.pretrained:
-            p.relabel_next = 0
+        self.trained(stats)
+        if self.progress.pretrained:
+            self.progress.relabel_next = 0
 
     def env_step(self, action: np.ndarray) -> None:
         """One environment step into the buffer; a finished episode's true return into the metrics."""
@@ -418,12 +415,17 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.labels_remain = self.feedback.budget_left() > 0
         if stats is None:  # every answer was a skip: nothing to learn from yet
             return
-        self.progress.sessions_trained += 1  # the reward model's version from here on
-        self.progress.labels_trained = stats.n_labels
+        self.trained(stats)
         self.learned_from_session(first)
         self.progress.pretrained = True
-        self.metrics.log(self.progress.env_step, reward_metrics(stats))
         self.save_checkpoint()
+
+    def trained(self, stats: RewardTrainStats) -> None:
+        """Count a reward training (the model's version from here on) and log what it did."""
+        p = self.progress
+        p.sessions_trained += 1
+        p.labels_trained = stats.n_labels
+        self.metrics.log(p.env_step, reward_metrics(stats))
 
     def evaluate(self) -> None:
         """Deterministic episodes; success rate, true return and the wall time so far into the metrics."""

@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 from test_app import wait_until
-from test_browser import CHROMIUM, CHROMIUM_ARGS, answer, open_tab, shown_query
+from test_browser import answer, browser, open_tab, shown_query
 
 from app.config import ServeConfig
 from app.server import App
@@ -20,7 +20,9 @@ from rune.config import TeacherConfig, TrainConfig
 from rune.sac import SACConfig
 from rune.store import Store
 
-playwright_sync = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
+
+__all__ = ["browser"]  # the fixture, shared with test_browser
 
 pytestmark = pytest.mark.browser
 
@@ -61,16 +63,6 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[App]:
     app.start()
     yield app
     app.stop()
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Any]:
-    if not CHROMIUM.exists():
-        pytest.skip("needs Chromium at /usr/bin/chromium")
-    with playwright_sync.sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-        yield browser
-        browser.close()
 
 
 def env_step(store: Store, run_id: str) -> int:
