@@ -344,6 +344,10 @@ def test_the_labels_download_as_jsonl(ada: Any, served: tuple[App, FakeLauncher]
     with ada.expect_download(timeout=30_000) as download:
         ada.get_by_role("button", name="Download JSONL", exact=True).click()
     path = download.value.path()
+    # viser says "Received demo.jsonl" over the side panel's tabs and keeps it while the mouse
+    # rests on it; moved away, it closes by itself and the tabs are free again.
+    ada.mouse.move(VIEWPORT["width"] // 2, VIEWPORT["height"] - 1)
+    ada.get_by_text("Received demo.jsonl").wait_for(state="hidden", timeout=15_000)
     records = [json.loads(line) for line in Path(path).read_text().splitlines()]
     assert download.value.suggested_filename == "demo.jsonl"
     assert {r["query_id"] for r in records} == set(labels(served[0]))
