@@ -1,15 +1,18 @@
-"""`rune experiment`: a grid of runs (tasks x algorithms x methods x label budgets x seeds) and its summary.
+"""`rune experiment`: a grid of runs (tasks x algorithms x methods x variants x label budgets x seeds)
+and its summary.
 
 Every cell of the grid is an ordinary run directory, `OUT/TASK/METHOD-fFEEDBACK-sSEED` (METHOD is
-prefixed `ppo-` for PrefPPO), trained by `rune.train.run_training` with a scripted teacher, so any
-cell can be inspected, exported or resumed like a run of `rune train`. Running the same command
-again skips the finished cells and resumes the others from their checkpoints.
+prefixed `ppo-` for PrefPPO and followed by `+TECHNIQUE...` for a variant other than `none`),
+trained by `rune.train.run_training` with a scripted teacher, so any cell can be inspected,
+exported or resumed like a run of `rune train`. Running the same command again skips the finished
+cells and resumes the others from their checkpoints.
 
 Cells run in local processes (`--workers N`, started with spawn, one fresh process per cell) or,
 with `--ray-address`, as Ray tasks, again one fresh worker process per cell (then OUT must be on a
 filesystem every node shares, and rune installed on each). Afterwards `OUT/summary.md` holds the
-paper's Table 1 for the grid (mean ± sample std over seeds of the final evaluation's success rate)
-and `OUT/curves/` one learning-curve PNG per task and budget, comparing the methods.
+paper's Table 1 for the grid (mean ± sample std over seeds of the final success rate), the smallest
+budget at which each method's every seed reaches `SOLVED` success, and `OUT/curves/` one
+learning-curve PNG per task and budget, comparing the methods.
 
 The command line builds `ExperimentConfig` before it knows which subcommand runs, so this module
 imports no more than `rune.config` does: training, plotting and Ray are imported where used.
@@ -53,6 +56,36 @@ LABELS: dict[tuple[str, str], str] = {
 }
 """How the summary names each (algorithm, method), as the paper does."""
 
+TECHNIQUES: dict[str, dict[str, object]] = {
+    "policy-aligned": {"selector": "policy-aligned"},
+    "hybrid-replay": {"hybrid_replay": 0.5},
+    "crop": {"augment": "crop"},
+    "pseudo-labels": {"pseudo_labels": True},
+}
+"""The fewer-labels techniques `--variants` combine, each as the `TrainConfig` options it sets, at
+the reference values (QPA's policy-aligned queries and hybrid replay, SURF's temporal crops and
+pseudo-labels); their other options (`--base.crop-steps`, `--base.pseudo-threshold`, ...) come
+from `--base`."""
+
+NO_VARIANT = "none"
+"""The variant that adds no technique to `--base`."""
+
+
+def variant_techniques(variant: str) -> tuple[str, ...]:
+    """The techniques of a variant (`none`, or names of `TECHNIQUES` joined by `+`), in the
+    registry's order, so that two spellings of one variant name one run directory."""
+    if variant == NO_VARIANT:
+        return ()
+    names = variant.split("+")
+    unknown = [name for name in names if name not in TECHNIQUES]
+    if unknown or len(set(names)) != len(names):
+        what = f"unknown technique {unknown[0]!r}" if unknown else "a technique named twice"
+        raise ConfigError(
+            f"--variants {variant!r}: {what}; give {NO_VARIANT} or techniques joined by +, "
+            f"from {', '.join(TECHNIQUES)} (for example policy-aligned+hybrid-replay)"
+        )
+    return tuple(name for name in TECHNIQUES if name in names)
+
 
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
@@ -66,6 +99,10 @@ class ExperimentConfig:
     """Exploration methods to compare."""
     algos: tuple[Algo, ...] = ("sac",)
     """RL algorithms: `sac` (PEBBLE) and/or `ppo` (PrefPPO, which runs rune and pebble only)."""
+    variants: tuple[str, ...] = (NO_VARIANT,)
+    """Fewer-labels variants of every method: `none`, or techniques joined by `+` from
+    policy-aligned, hybrid-replay (QPA), crop and pseudo-labels (SURF); for example
+    `--variants none policy-aligned+hybrid-replay+crop+pseudo-labels`."""
     feedback: tuple[int, ...] = (1000,)
     """Label budgets."""
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
@@ -97,16 +134,23 @@ class Cell:
     """Label budget."""
     seed: int
     """Seed."""
+    techniques: tuple[str, ...] = ()
+    """Fewer-labels techniques on top of the method (names of `TECHNIQUES`, in its order)."""
 
     @property
     def method_key(self) -> str:
-        """The method as directories name it: `rune`, or `ppo-rune` for PrefPPO."""
-        return self.method if self.algo == "sac" else f"{self.algo}-{self.method}"
+        """The method as directories name it: `rune`, `ppo-rune` for PrefPPO, then `+crop` and
+        the like for each technique."""
+        return "+".join((self._algo_method, *self.techniques))
 
     @property
     def label(self) -> str:
         """The method as the summary names it."""
-        return LABELS.get((self.algo, self.method), self.method_key)
+        return " + ".join((LABELS.get((self.algo, self.method), self._algo_method), *self.techniques))
+
+    @property
+    def _algo_method(self) -> str:
+        return self.method if self.algo == "sac" else f"{self.algo}-{self.method}"
 
     def run_dir(self, out: Path) -> Path:
         """OUT/TASK/METHOD-fFEEDBACK-sSEED."""
@@ -125,22 +169,26 @@ class Outcome:
 
 def grid(config: ExperimentConfig) -> list[Cell]:
     """Every cell of the grid, PrefPPO's unsupported methods left out."""
+    variants = list(dict.fromkeys(variant_techniques(v) for v in config.variants))
     return [
-        Cell(task, algo, method, feedback, seed)
+        Cell(task, algo, method, feedback, seed, techniques)
         for task in config.tasks
         for feedback in config.feedback
         for algo in config.algos
         for method in config.methods
         if algo == "sac" or method in PPO_METHODS
+        for techniques in variants
         for seed in config.seeds
     ]
 
 
 def cell_config(config: ExperimentConfig, cell: Cell, resume: bool) -> TrainConfig:
-    """The `TrainConfig` of one cell: the base options with the cell's own."""
+    """The `TrainConfig` of one cell: the base options, its techniques' and its own."""
     threads = config.base.threads or max(1, (os.cpu_count() or 1) // max(1, config.workers))
+    options = {name: value for t in cell.techniques for name, value in TECHNIQUES[t].items()}
     return dataclasses.replace(
         config.base,
+        **options,  # type: ignore[arg-type]
         task=cell.task,
         algo=cell.algo,
         method=cell.method,
@@ -400,6 +448,32 @@ def summary_table(results: Sequence[CellResult]) -> str:
     return "\n".join(lines)
 
 
+SOLVED = 0.9
+"""Final success rate at which a run counts as having solved its task."""
+
+
+def smallest_budgets(results: Sequence[CellResult]) -> str:
+    """Markdown table: per (task, method), the smallest budget of the grid at which every seed's
+    final success rate reaches `SOLVED`, among the budgets whose seeds have all finished."""
+    budgets: dict[tuple[str, str], dict[int, list[CellResult]]] = {}
+    for (task, feedback, label), group in _groups(results).items():
+        budgets.setdefault((task, label), {})[feedback] = group
+    lines = [
+        f"| Task | Method | Smallest budget with every seed >= {SOLVED} | Budgets with every seed finished |",
+        "|---|---|---:|---|",
+    ]
+    for (task, label), groups in budgets.items():
+        done = {
+            feedback: finals
+            for feedback, group in sorted(groups.items())
+            if len(finals := [f for r in group if (f := r.final) is not None]) == len(group)
+        }
+        solved = [feedback for feedback, finals in done.items() if all(f.success >= SOLVED for f in finals)]
+        smallest = str(solved[0]) if solved else "none"
+        lines.append(f"| {task} | {label} | {smallest} | {', '.join(map(str, done)) or 'none yet'} |")
+    return "\n".join(lines)
+
+
 def plot_curves(results: Sequence[CellResult], out: Path) -> list[Path]:
     """One PNG per (task, feedback): success rate and true return against env steps, a line per method
     (mean over the seeds that reached each step, band ± one std)."""
@@ -467,6 +541,8 @@ def write_summary(config: ExperimentConfig) -> str:
             "",
             summary_table(results),
             "",
+            smallest_budgets(results),
+            "",
             *[f"![{p.stem}](curves/{p.name})" for p in curves],
             "",
         ]
@@ -512,7 +588,7 @@ def _check(config: ExperimentConfig) -> None:
         raise ConfigError("--teacher human needs people: experiments use scripted teachers")
     cells = grid(config)
     if not cells:
-        raise ConfigError("the grid is empty: give at least one task, algo, method, budget and seed")
+        raise ConfigError("the grid is empty: give at least one task, algo, method, variant, budget and seed")
     for cell in cells:
         validate(cell_config(config, cell, resume=False))
 

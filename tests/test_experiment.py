@@ -8,18 +8,20 @@ from pathlib import Path
 
 import pytest
 
-from rune.config import TrainConfig
+from rune.config import Method, TrainConfig
 from rune.experiment import (
     Cell,
     CellResult,
     ExperimentConfig,
     RayClusterError,
+    cell_config,
     cell_state,
     check_fits,
     experiment_main,
     grid,
     mean_std,
     read_metrics,
+    smallest_budgets,
     summary_table,
 )
 from rune.store import Store
@@ -96,6 +98,24 @@ def test_grid_cells_name_their_run_directories() -> None:
     assert {c.label for c in cells} == {"PEBBLE + RUNE", "PEBBLE + ICM", "PrefPPO + RUNE"}
 
 
+def test_variants_add_their_techniques_to_every_method() -> None:
+    config = _grid(Path("out"), methods=("rune",), variants=("none", "pseudo-labels+policy-aligned"))
+    plain, combined = grid(config)
+    assert plain.run_dir(Path("out")) == Path("out/reach-v3/rune-f15-s0")  # as before variants existed
+    assert combined.run_dir(Path("out")) == Path("out/reach-v3/rune+policy-aligned+pseudo-labels-f15-s0")
+    assert combined.label == "PEBBLE + RUNE + policy-aligned + pseudo-labels"
+    run = cell_config(config, combined, resume=False)
+    assert (run.selector, run.pseudo_labels, run.hybrid_replay, run.augment) == (
+        "policy-aligned",
+        True,
+        0,
+        "none",
+    )
+    assert cell_config(config, plain, resume=False).selector == TINY.selector
+    # Two spellings of one variant are one variant.
+    assert len(grid(dataclasses.replace(config, variants=("crop+hybrid-replay", "hybrid-replay+crop")))) == 1
+
+
 def test_cell_state_tells_finished_resumable_and_lost_runs_apart(tmp_path: Path) -> None:
     run_dir = tmp_path / "rune-f15-s0"
     assert cell_state(run_dir) == "new"
@@ -140,6 +160,21 @@ def test_summary_follows_the_results_protocol_on_a_synthetic_metrics_file(tmp_pa
     # success 0.30 and 0.50: mean 0.40, sample std 0.14; return 3 and 6: 4.5 ± 2.1
     assert "| door-close-v3 | 500 | PEBBLE + RUNE | 0.40 ± 0.14 | 0.50 ± 0.00 | 4 ± 2 | 2/3 |" in table
     assert mean_std([2.0]) == (2.0, 0.0)
+
+    def run(method: Method, budget: int, seed: int, *last: float, finished: bool = True) -> CellResult:
+        evaluations = {"eval/success_rate": dict(enumerate(last))}
+        return CellResult(Cell("door-close-v3", "sac", method, budget, seed), finished, evaluations)
+
+    budgets = smallest_budgets(
+        [
+            run("rune", 50, 0, 1, 1, 1), run("rune", 50, 1, 1, 1, 0.6),
+            run("rune", 100, 0, 1, 1, 0.9), run("rune", 100, 1, 1, 0.9, 1),
+            run("rune", 200, 0, 1, 1, 1, finished=False), run("pebble", 50, 0, 0, 0, 0),
+        ]
+    )  # fmt: skip
+    # RUNE: one seed of 50 short of 0.9 (0.87), both of 100 at 0.97; 200 still running.
+    assert "| door-close-v3 | PEBBLE + RUNE | 100 | 50, 100 |" in budgets
+    assert "| door-close-v3 | PEBBLE | none | 50 |" in budgets
     csv = tmp_path / "metrics.csv"
     csv.write_text("step,name,value\n10,train/success,False\n20,eval/return,1.5\n20,eval/return,2.5\n")
     assert read_metrics(csv) == {"train/success": {10: 0.0}, "eval/return": {20: 2.5}}
@@ -152,6 +187,8 @@ def test_summary_follows_the_results_protocol_on_a_synthetic_metrics_file(tmp_pa
         ({"base": dataclasses.replace(TINY, seed=3)}, "--base.seed is set per cell: use --seeds"),
         ({"base": dataclasses.replace(TINY, session_size=0)}, "--session-size must be positive"),
         ({"workers": 0}, "--workers"),
+        ({"variants": ("none", "crop+crops")}, "--variants 'crop+crops': unknown technique 'crops'"),
+        ({"variants": ("crop+crop",)}, "a technique named twice"),
     ],
 )
 def test_bad_grids_fail_before_training_with_one_line(
