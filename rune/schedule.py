@@ -90,6 +90,16 @@ class Schedule:
         fraction = min(1.0, (env_step - self.first_query) / self._spend_span())
         return min(self.budget, head + math.floor((self.budget - head) * fraction))
 
+    def last_ask_step(self) -> int:
+        """The env step by which the whole budget has been asked, if labels keep pace (a session
+        starts when it is due; in `continuous`, the allowance reaches the budget)."""
+        if self.budget <= 0:
+            return 0
+        if self.continuous:
+            return self.step_for(self.budget - 1) or self.first_query
+        sessions = math.ceil(self.budget / self.session_size)
+        return self.first_session + (sessions - 1) * self.interval
+
     def step_for(self, asked: int) -> int | None:
         """`continuous`: the first env step whose allowance exceeds `asked` (None: never)."""
         if asked >= self.budget:

@@ -28,7 +28,7 @@ import torch
 from rune import metrics
 from rune.buffer import BufferSpec, ReplayBuffer
 from rune.collect import Collector, EvalStats, Policy, evaluate
-from rune.config import ConfigError, TrainConfig, one_line, validate
+from rune.config import ConfigError, TrainConfig, advice, one_line, validate
 from rune.envs import MetaWorldEnv, UnknownTaskError, check_task
 from rune.epic import Coverage, coverage_from_random_policy, epic_distance_to_true
 from rune.feedback import FeedbackLoop, reward_metrics
@@ -620,6 +620,8 @@ def run_training(config: TrainConfig, labeller_factory: LabellerFactory) -> None
     """Run (or resume) `config` to completion; errors are recorded in the store and re-raised."""
     check_task(config.task)
     validate(config)
+    for note in advice(config):
+        print(f"rune: note: {note}", file=sys.stderr)
     run_dir = config.resolved_run_dir()
     if run_dir.exists() and not run_dir.is_dir():
         raise ConfigError(f"--run-dir {run_dir} is a file, not a directory: name a directory")

@@ -10,11 +10,12 @@ import pytest
 import torch
 
 from rune.buffer import BufferSpec, ReplayBuffer
-from rune.config import ConfigError, TeacherConfig, TrainConfig, validate
+from rune.config import ConfigError, TeacherConfig, TrainConfig, advice, validate
 from rune.dataset import export_dataset
 from rune.feedback import FeedbackLoop
 from rune.reward_model import PseudoLabels, RewardEnsemble, TemporalCrop, TrainingPairs, pseudo_label_loss
 from rune.sac import SACConfig
+from rune.schedule import Schedule
 from rune.store import Store
 from rune.train import TRAINERS, Trainer, run_training
 from teachers import labeller_for
@@ -146,6 +147,21 @@ def test_hybrid_replay_draws_its_share_of_each_batch_from_the_recent_transitions
 def test_bad_fewer_label_options_name_the_flag(overrides: dict[str, object], message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         validate(TrainConfig(**overrides))  # type: ignore[arg-type]
+
+
+def test_an_aligned_window_longer_than_the_labelling_is_pointed_out() -> None:
+    # rune serve's run: 200 labels asked from step 1000 to 35% of 30k; 30 episodes of 500 steps
+    # are 15k transitions, more than the buffer holds by then.
+    serve = TrainConfig(schedule="continuous", feedback=200, steps=30_000, unsup_steps=4000)
+    assert Schedule.of(serve).last_ask_step() == 10_500
+    (note,) = advice(dataclasses.replace(serve, selector="policy-aligned"))
+    assert "hold 15000 transitions" in note and "about step 10500" in note and "whole buffer" in note
+    assert advice(dataclasses.replace(serve, hybrid_replay=0.5, aligned_episodes=5)) == []
+    assert advice(serve) == []  # no technique that reads the window
+    # The paper's schedule: 1000 labels in sessions of 50 every 5000 steps from step 10k.
+    paper = TrainConfig(selector="policy-aligned")
+    assert Schedule.of(paper).last_ask_step() == paper.first_session_step() + 19 * paper.session_interval
+    assert advice(paper) == []
 
 
 TINY = TrainConfig(
