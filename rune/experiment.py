@@ -521,12 +521,19 @@ def _curve(series: Sequence[dict[int, float]]) -> tuple[list[int], list[float], 
     return steps, [m for m, _ in stats], [s for _, s in stats]
 
 
+def base_uses(base: TrainConfig, options: dict[str, object]) -> bool:
+    """Whether `base` sets every one of a technique's `options` (so each cell has it)."""
+    return all(getattr(base, name) == value for name, value in options.items())
+
+
 def write_summary(config: ExperimentConfig) -> str:
     """Write OUT/summary.md and OUT/curves/*.png from the run directories; return the markdown."""
     results = collect_results(config)
     curves = plot_curves(results, config.out / "curves")
     base = config.base
     short = "" if base.eval_episodes >= PROTOCOL_EPISODES else f"; the protocol asks {PROTOCOL_EPISODES}"
+    in_base = [name for name, options in TECHNIQUES.items() if base_uses(base, options)]
+    also = f" Every run also has {', '.join(in_base)}, from `--base`." if in_base else ""
     text = "\n".join(
         [
             "# Experiment summary",
@@ -537,7 +544,7 @@ def write_summary(config: ExperimentConfig) -> str:
             f"{short});"
             f" training success is the share of training episodes that succeeded over the same span. Each "
             f"cell is the mean ± sample std over its finished seeds (the Seeds column); teacher "
-            f"`{base.teacher.name}`.",
+            f"`{base.teacher.name}`.{also}",
             "",
             summary_table(results),
             "",

@@ -10,10 +10,12 @@ import pytest
 
 from rune.config import Method, TrainConfig
 from rune.experiment import (
+    TECHNIQUES,
     Cell,
     CellResult,
     ExperimentConfig,
     RayClusterError,
+    base_uses,
     cell_config,
     cell_state,
     check_fits,
@@ -69,6 +71,7 @@ def test_two_cell_grid_runs_then_skips_finished_cells(
     summary = (tmp_path / "summary.md").read_text()
     assert "| reach-v3 | 15 | PEBBLE + RUNE |" in summary and "| reach-v3 | 15 | PEBBLE |" in summary
     assert "1/1 |" in summary and "![reach-v3-f15](curves/reach-v3-f15.png)" in summary
+    assert "Every run also has" not in summary  # no technique in --base
     assert (tmp_path / "curves" / "reach-v3-f15.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert experiment_main(config, labeller_for) == 0
     assert "0 runs to train, 2 already finished" in capsys.readouterr().out
@@ -112,6 +115,7 @@ def test_variants_add_their_techniques_to_every_method() -> None:
         "none",
     )
     assert cell_config(config, plain, resume=False).selector == TINY.selector
+    assert base_uses(run, TECHNIQUES["policy-aligned"]) and not base_uses(run, TECHNIQUES["crop"])
     # Two spellings of one variant are one variant.
     assert len(grid(dataclasses.replace(config, variants=("crop+hybrid-replay", "hybrid-replay+crop")))) == 1
 
