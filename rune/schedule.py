@@ -98,7 +98,7 @@ class Schedule:
         if self.continuous:
             return self.step_for(self.budget - 1) or self.first_query
         sessions = math.ceil(self.budget / self.session_size)
-        return self.first_session + (sessions - 1) * self.interval
+        return self.next_session_step(sessions - 2) if sessions > 1 else self.first_session
 
     def step_for(self, asked: int) -> int | None:
         """`continuous`: the first env step whose allowance exceeds `asked` (None: never)."""
