@@ -377,6 +377,9 @@ def _read_npz(path: Path) -> PreferenceDataset:
         missing = [key for key in _NPZ_KEYS if key not in arrays]
         if missing:
             raise ValueError(f"no arrays {', '.join(missing)}")
+        for name in ("annotator", "source"):
+            if arrays[name].dtype.kind != "U":  # numbers would be stored as their digits
+                raise ValueError(f"{name} must be strings, got {arrays[name].dtype}")
         meta = _parse_meta(json.loads(str(arrays["meta"])), path)
         unknown = np.full((len(arrays["label"]), meta.segment_length), np.nan)
         floats = [name for name in _ARRAY_FIELDS if name not in ("annotator", "source")]
@@ -434,6 +437,29 @@ def _number(value: Any) -> float:
     return math.nan if value is None else float(value)
 
 
+MAX_LABEL_SECONDS = 30 * 24 * 3600.0
+"""Most seconds an imported label may have taken: longer than any pair stays on a screen."""
+
+_RANGES = {"seconds": (0.0, MAX_LABEL_SECONDS), "mean_pref": (0.0, 1.0), "disagreement": (0.0, 1.0)}
+"""Where an imported record's numbers must lie (NaN, or a missing value, is unknown and allowed)."""
+
+
+def _bounded(record: dict[str, Any], name: str, default: float = math.nan) -> float:
+    """`record[name]` as a float within `_RANGES` (or any finite number), NaN if unknown."""
+    number = _number(record.get(name, default))
+    low, high = _RANGES.get(name, (-math.inf, math.inf))
+    if not math.isnan(number) and not (low <= number <= high and math.isfinite(number)):
+        raise ValueError(f"{name} must lie in [{low:g}, {high:g}] or be null, got {record[name]!r}")
+    return number
+
+
+def _text(value: Any, name: str) -> str:
+    """`value` if it is a string; anything else (a number, an object) is refused, never stored as its repr."""
+    if not isinstance(value, str):
+        raise ValueError(f"{name} must be a string, got {type(value).__name__} {json.dumps(value)[:40]}")
+    return value
+
+
 def _unrenderable_segment(task: str, obs: Any, act: Any, true_reward: Any | None) -> Segment:
     """A segment from a file: arrays as given, no physics or task state to replay it with."""
     obs, act = np.asarray(obs, np.float32), np.asarray(act, np.float32)
@@ -469,18 +495,18 @@ def _jsonl_pair(record: dict[str, Any]) -> _Pair:
         session=_sqlite_int(record["session"], "session"),
         segment0_id=_sqlite_int(record["segment0_id"], "segment0_id"),
         segment1_id=_sqlite_int(record["segment1_id"], "segment1_id"),
-        score=_number(record.get("score")),
-        mean_pref=_number(record.get("mean_pref", 0.5)),
-        disagreement=_number(record.get("disagreement", 0.0)),
+        score=_bounded(record, "score"),
+        mean_pref=_bounded(record, "mean_pref", 0.5),
+        disagreement=_bounded(record, "disagreement", 0.0),
         status="answered",
     )
     label = Label(
         query_id=query.id,
         choice=choice,
-        annotator=str(record["annotator"]),
+        annotator=_text(record["annotator"], "annotator"),
         source=record["source"],
         created_at=str(record["created_at"]),
-        seconds=_number(record.get("seconds")),
+        seconds=_bounded(record, "seconds"),
     )
     return _Pair(query, label, segment(0), segment(1))
 

@@ -363,3 +363,36 @@ def test_a_dataset_from_a_newer_rune_is_refused(
     arrays["meta"] = np.array(json.dumps({**json.loads(str(arrays["meta"])), "schema_version": 99}))
     np.savez(tmp_path / "future.npz", **arrays)
     _refused(capsys, lambda: import_main(tmp_path / "future.npz", tmp_path / "fresh"), "upgrade rune-hitl")
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("annotator", {"name": "ada"}, "annotator must be a string"),
+        ("annotator", 7, "annotator must be a string"),
+        ("seconds", 2**70, "seconds must lie in"),
+        ("seconds", -1.0, "seconds must lie in"),
+        ("mean_pref", 3.0, "mean_pref must lie in"),
+        ("disagreement", float("inf"), "disagreement must lie in"),
+    ],
+)
+def test_import_refuses_annotators_that_are_not_text_and_numbers_out_of_range(
+    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], field: str, value: object, match: str
+) -> None:
+    export_dataset(run_dir, tmp_path / "pairs.jsonl")
+    lines = (tmp_path / "pairs.jsonl").read_text().splitlines()
+    lines[1] = json.dumps({**json.loads(lines[1]), field: value})
+    (tmp_path / "edited.jsonl").write_text("\n".join(lines) + "\n")
+    _refused(capsys, lambda: import_main(tmp_path / "edited.jsonl", tmp_path / "fresh"), match)
+    assert not (tmp_path / "fresh").exists()
+
+
+def test_import_refuses_an_npz_whose_annotators_are_not_text(
+    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    export_dataset(run_dir, tmp_path / "pairs.npz")
+    with np.load(tmp_path / "pairs.npz") as npz:
+        arrays = dict(npz)
+    arrays["annotator"] = np.arange(len(arrays["label"]))
+    np.savez(tmp_path / "numbers.npz", **arrays)
+    _refused(capsys, lambda: import_main(tmp_path / "numbers.npz", tmp_path / "fresh"), "annotator must be")
