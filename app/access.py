@@ -17,12 +17,21 @@ Where it hooks in. viser 1.1.1 serves its page and its websocket from a single
 `websockets.asyncio.server.serve(ws_handler, host, port, process_request=viser_http_server, ...)`
 call, made in the server's thread while `ViserServer.__init__` runs, and offers no hook of its
 own. `start_viser` swaps `websockets.asyncio.server.serve` for the length of that constructor
-only, and the swap passes viser's arguments through with two changes, both websockets' own
-extension points: `Gate.process_request` runs before viser's `process_request` (a refused request
-never reaches viser), and the connection handler is wrapped so that the tab's role is known when
-viser calls `on_client_connect` (through a context variable: viser runs that callback in a task
-started from the connection's own task, which inherits it). If viser stops starting its server
-this way, `start_viser` refuses to run rather than serve without the checks.
+only, and the swap passes viser's arguments through with these changes, all through websockets'
+own extension points:
+
+- `Gate.process_request` runs before viser's `process_request` (a refused request never reaches
+  viser);
+- the connection handler is wrapped so that viser reads the connection through an
+  `app.inbox.Inbox`, which drops whatever the tab's page never sends, and so that the tab's role
+  and inbox are known when viser calls `on_client_connect` (through a context variable: viser
+  runs that callback in a task started from the connection's own task, which inherits it);
+- an incoming frame may hold `app.inbox.MAX_MESSAGE_BYTES`, not viser's 50 MB;
+- a request that websockets cannot parse (oversized headers) is answered 400, not dropped
+  without a word (`_RefusingProtocol`).
+
+If viser stops starting its server this way, `start_viser` refuses to run rather than serve
+without the checks.
 """
 
 from __future__ import annotations
@@ -38,15 +47,19 @@ import logging
 import secrets
 import socket
 import threading
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Generator
 from typing import Any, Literal
 from urllib.parse import parse_qs, urlsplit
 
 import viser
 import websockets.asyncio.server
 from websockets.asyncio.server import ServerConnection
-from websockets.exceptions import InvalidHandshake
+from websockets.exceptions import InvalidHandshake, InvalidMessage
 from websockets.http11 import Request, Response
+from websockets.protocol import CONNECTING, Protocol
+from websockets.server import ServerProtocol
+
+from app.inbox import MAX_MESSAGE_BYTES, FilteredConnection, Inbox
 
 Role = Literal["labeller", "operator"]
 """What a tab may do: label (everyone with a token), or also run the trainer (the operator)."""
@@ -60,7 +73,7 @@ WILDCARD_HOSTS = frozenset({"0.0.0.0", "::", ""})
 SECURITY_HEADERS = {"X-Frame-Options": "DENY", "Referrer-Policy": "no-referrer"}
 """Sent with every page: no other site may frame it, and no link carries the token away."""
 
-_ROLE: contextvars.ContextVar[Role | None] = contextvars.ContextVar("rune_role", default=None)
+_INBOX: contextvars.ContextVar[Inbox | None] = contextvars.ContextVar("rune_inbox", default=None)
 
 _SWAP_LOCK = threading.Lock()
 """Held while `websockets.asyncio.server.serve` is swapped, so two servers starting at once in one
@@ -115,6 +128,8 @@ class Admission:
     """The role its token grants; None if it is refused."""
     reason: str = ""
     """Why it is refused, in one line for the browser."""
+    status: http.HTTPStatus = http.HTTPStatus.FORBIDDEN
+    """The answer to a refused request: 403, or 400 for one that is not well formed."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,12 +157,16 @@ class Gate:
         """
         local_host, local_port = str(local_address[0]), int(local_address[1])
         names = self.own_names(local_host)
-        host = _host_and_port(request.headers.get("Host", ""), 80)
+        hosts, origins = request.headers.get_all("Host"), request.headers.get_all("Origin")
+        if len(hosts) > 1 or len(origins) > 1:  # which one counts is up to whoever reads them: none
+            return Admission(
+                None, "refused: more than one Host or Origin header", http.HTTPStatus.BAD_REQUEST
+            )
+        host = _host_and_port(hosts[0] if hosts else "", 80)
         if host is None or host[1] != local_port or host[0] not in names:
             return Admission(None, "refused: the Host header does not name this server")
-        origin = request.headers.get("Origin")
-        if origin is not None:
-            parts = urlsplit(origin)
+        if origins:
+            parts = urlsplit(origins[0])
             where = _host_and_port(parts.netloc, 80) if parts.scheme == "http" else None
             if where is None or where[1] != local_port or where[0] not in names:
                 return Admission(None, "refused: requests from pages of other sites are not accepted")
@@ -165,7 +184,7 @@ class Gate:
         async def check(connection: ServerConnection, request: Request) -> Response | None:
             admission = self.admit(request, connection.local_address)
             if admission.role is None:
-                return connection.respond(http.HTTPStatus.FORBIDDEN, f"{admission.reason}\n")
+                return connection.respond(admission.status, f"{admission.reason}\n")
             response = None if inner is None else inner(connection, request)
             if isinstance(response, Awaitable):
                 response = await response
@@ -185,14 +204,53 @@ class Gate:
     def handler(
         self, inner: Callable[[ServerConnection], Awaitable[None]]
     ) -> Callable[[ServerConnection], Awaitable[None]]:
-        """A websockets connection handler that records the connection's role, then runs `inner`."""
+        """A websockets connection handler that runs `inner` on the connection seen through an inbox."""
 
         async def handle(connection: ServerConnection) -> None:
             assert connection.request is not None  # the handshake, checked above, is done
-            _ROLE.set(self.admit(connection.request, connection.local_address).role)
-            await inner(connection)
+            role = self.admit(connection.request, connection.local_address).role or "labeller"
+            address = connection.remote_address
+            inbox = Inbox(role, f"{address[0]}:{address[1]}" if address else "an unknown address")
+            _INBOX.set(inbox)
+            await inner(FilteredConnection(connection, inbox))  # type: ignore[arg-type]
 
         return handle
+
+
+class _RefusingProtocol(ServerProtocol):
+    """websockets' server side, except that a request it cannot read is answered 400 Bad Request.
+
+    websockets closes a connection whose request it cannot parse (a header line over 8 KiB, more
+    than 128 headers, something that is not HTTP) without a word; a person's script is better
+    told. Everything else, the failed handshake that websockets logs included, is unchanged.
+    """
+
+    def parse(self) -> Generator[None]:
+        if self.state is CONNECTING:
+            try:
+                request = yield from Request.parse(self.reader.read_line)
+            except Exception as error:
+                self.handshake_exc = InvalidMessage("did not receive a valid HTTP request")
+                self.handshake_exc.__cause__ = error
+                reason = (
+                    f"refused: not an HTTP request this server can read ({error or type(error).__name__})"
+                )
+                self.send_response(self.reject(http.HTTPStatus.BAD_REQUEST, f"{reason}\n"))
+                yield
+            self.events.append(request)
+        yield from Protocol.parse(self)
+
+
+def _refusing_connection(protocol: ServerProtocol, *args: Any, **kwargs: Any) -> ServerConnection:
+    """websockets' `create_connection`, with `protocol` made a `_RefusingProtocol`.
+
+    websockets builds the protocol just before calling this, so it has read nothing yet and its
+    parser can start again as the subclass's.
+    """
+    protocol.__class__ = _RefusingProtocol
+    protocol.parser = protocol.parse()
+    next(protocol.parser)
+    return ServerConnection(protocol, *args, **kwargs)
 
 
 def _query_token(request: Request) -> str | None:
@@ -214,12 +272,17 @@ def _token(request: Request, port: int) -> str | None:
     return None if morsel is None else morsel.value
 
 
-def connection_role() -> Role:
-    """The role of the tab whose connection runs this code; a labeller if it cannot be told.
+def claim_tab(client: viser.ClientHandle) -> Role:
+    """The role of `client`, whose connection runs this code; its inbox admits its widgets from now.
 
-    Valid only in viser's async `on_client_connect` callbacks (see the module docstring).
+    A labeller if it cannot be told. Valid only in viser's async `on_client_connect` callbacks
+    (see the module docstring).
     """
-    return _ROLE.get() or "labeller"
+    inbox = _INBOX.get()
+    if inbox is None:
+        return "labeller"
+    inbox.client = client
+    return "operator" if inbox.role == "operator" else "labeller"
 
 
 def start_viser(host: str, port: int, gate: Gate) -> viser.ViserServer:
@@ -234,6 +297,8 @@ def start_viser(host: str, port: int, gate: Gate) -> viser.ViserServer:
 
     def serve(handler: Any, *args: Any, process_request: Any = None, **kwargs: Any) -> Any:
         calls.append(True)
+        kwargs["max_size"] = MAX_MESSAGE_BYTES  # viser asks for 50 MB, for uploads the app never takes
+        kwargs["create_connection"] = _refusing_connection
         return original(
             gate.handler(handler), *args, process_request=gate.process_request(process_request), **kwargs
         )

@@ -34,7 +34,7 @@ from app.access import (
     QuietHandshakes,
     Role,
     base_url,
-    connection_role,
+    claim_tab,
     exposure_warning,
     start_viser,
 )
@@ -305,7 +305,7 @@ class App:
     async def _note_role(self, client: viser.ClientHandle) -> None:
         # Async, so viser runs it on the connection's own task, where the role is known.
         with self._lock:
-            self._roles[client.client_id] = connection_role()
+            self._roles[client.client_id] = claim_tab(client)
 
     def _connect(self, client: viser.ClientHandle) -> None:
         with self._lock:
@@ -330,7 +330,14 @@ class App:
         panel.set_width(SIDE_WIDTH)
         tab = Tab(holder, role, labelling, progress, controls)
         with self._lock:
-            self._tabs[client.client_id] = tab
+            # viser runs this and `_disconnect` on its thread pool: a tab closed while it was being
+            # built may have been seen off already, and would otherwise stay here for good.
+            gone = self.server is None or client.client_id not in self.server.get_clients()
+            if not gone:
+                self._tabs[client.client_id] = tab
+        if gone:
+            labelling.close()
+            return
         tab.refresh(self.snapshot, self.trainer_status(), self.clips.eval_clip())
         # Reading localStorage waits for the browser's answer: not in this callback.
         threading.Thread(target=labelling.prefill_name, name="rune-prefill", daemon=True).start()

@@ -268,7 +268,7 @@ def test_a_name_is_shown_as_the_text_typed_never_as_html(
 
 def test_a_very_long_name_is_cut_to_100_characters(browser: Any, served: tuple[App, FakeLauncher]) -> None:
     app, _ = served
-    page = open_tab(browser, app.url, "y" * 100_000)
+    page = open_tab(browser, app.url, "y" * 50_000)  # a frame over 64 KiB closes the connection instead
     query = answer(page, key="2")
     assert labels(app)[query] == ("right", "y" * 100, "human")
     page.get_by_text(f"{'y' * 100}: 1 labels in this tab").wait_for(timeout=10_000)
