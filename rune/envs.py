@@ -73,9 +73,10 @@ class MetaWorldEnv:
     """One MetaWorld v3 task, each episode's goal placement drawn by `goals` from a seeded generator.
 
     Uses MetaWorld's environment classes directly rather than gymnasium's wrapper stack, so
-    episodes end only at the time limit (no auto-termination on success) and resets are seeded by
-    the generator this object owns: under either protocol the placement is drawn here and handed to
-    MetaWorld (its `_last_rand_vec`, frozen), never from numpy's global generator as B-Pref's is.
+    episodes end only at the time limit (no auto-termination on success), and seeds every reset
+    from the generator this object owns, never from numpy's global one as B-Pref does: under `mt1`
+    the variation is chosen here; under `paper` MetaWorld draws the placement from this generator,
+    redrawing it as the task's own code does until its constraints hold.
     """
 
     def __init__(
@@ -127,14 +128,21 @@ class MetaWorldEnv:
             self._env.set_task(self._tasks[index])
         else:
             index = -1
-            space = self._env._random_reset_space
-            assert space is not None, f"{self.task} has no random reset space"
-            # MetaWorld reads a frozen placement from `_last_rand_vec`; drawing it here keeps resets
-            # seeded by this object's generator.
-            self._env._last_rand_vec = self._rng.uniform(space.low, space.high).astype(np.float64)
-            self._env._freeze_rand_vec = True
-        obs, _ = self._env.reset()
+            # MetaWorld draws the placement itself, from the generator it is handed: many tasks
+            # redraw it in a loop until a constraint holds (goal and object apart, say), and a
+            # placement frozen for them would be redrawn as the same rejected one forever.
+            self._env._freeze_rand_vec = False
+            self._env.seeded_rand_vec = True
+            self._env.np_random = self._rng
+        self._env.reset()
         model = self._env.model
+        # Seven tasks (dial-turn, door-lock, drawer-open, faucet-open, lever-pull, window-close,
+        # window-open) move a body after the hand's reset steps without recomputing positions, so
+        # MetaWorld's first observation describes a state the physics is not in. Computed afresh,
+        # the first observation is what a replay of the stored step returns.
+        self._mujoco.mj_forward(model, self._env.data)
+        current = self._env._get_curr_obs_combined_no_goal()
+        self._env._prev_obs = current.copy()
         self.task_state = TaskState(
             task=self.task,
             task_index=index,
@@ -144,7 +152,7 @@ class MetaWorldEnv:
             target_pos=np.asarray(self._env._target_pos, np.float64).copy(),
         )
         self._steps = 0
-        return obs.astype(np.float32)
+        return self._observation(current, current, self.task_state)
 
     def step(self, action: np.ndarray) -> Step:
         """Apply `action` (clipped to [-1, 1]) for one control step."""
@@ -195,6 +203,10 @@ class MetaWorldEnv:
             self.restore(task_state, physics)
         else:
             previous = current
+        return self._observation(current, previous, task_state)
+
+    def _observation(self, current: np.ndarray, previous: np.ndarray, task_state: TaskState) -> np.ndarray:
+        """MetaWorld's observation from two frames' features: the goal is hidden under `paper`."""
         goal = np.zeros(3) if self.goals == "paper" else task_state.target_pos
         return np.hstack((current, previous, goal)).astype(np.float32)
 

@@ -1,9 +1,11 @@
+import signal
+
 import numpy as np
 import pytest
 import torch
 
 from rune.collect import EVAL_EPISODE, evaluate
-from rune.envs import GOALS, Goals, MetaWorldEnv, UnknownTaskError, check_task
+from rune.envs import GOALS, Goals, MetaWorldEnv, UnknownTaskError, check_task, task_names
 
 
 @pytest.mark.parametrize("task", ["door-close-v3", "window-close-v3", "reach-v3", "drawer-open-v3"])
@@ -113,3 +115,53 @@ def test_evaluate_can_record_its_first_episode_exactly_without_changing_the_resu
             previous = episode.physics[t - 1] if t else None
             observed = b.observation_at(episode.task_state, episode.physics[t], previous)
             np.testing.assert_allclose(observed, episode.obs[t], atol=1e-5)
+
+
+class _ResetTookTooLong(Exception):
+    pass
+
+
+def _too_long(*_: object) -> None:
+    raise _ResetTookTooLong
+
+
+RESET_CPU_SECONDS = 2.0
+"""CPU time one reset may take here (about 5 ms is usual): beyond it, the reset is taken to hang."""
+
+
+@pytest.mark.parametrize("goals", GOALS)
+@pytest.mark.parametrize("task", task_names())
+def test_every_task_resets_in_bounded_time_and_replays(task: str, goals: Goals) -> None:
+    # A reset that hangs is a CPU-bound loop (a task redrawing a placement that never changes), so
+    # a CPU-time alarm ends it; SIGALRM is left to pytest-timeout.
+    previous = signal.signal(signal.SIGPROF, _too_long)
+    seeds, resets = ((0, 1), 12) if goals == "paper" else ((0,), 3)
+    try:
+        for seed in seeds:
+            with MetaWorldEnv(task, seed=seed, goals=goals) as env:
+                for i in range(resets):
+                    signal.setitimer(signal.ITIMER_PROF, RESET_CPU_SECONDS)
+                    try:
+                        obs = env.reset()
+                    except _ResetTookTooLong:
+                        pytest.fail(f"{task} ({goals}, seed {seed}): reset {i + 1} did not return")
+                    finally:
+                        signal.setitimer(signal.ITIMER_PROF, 0)
+                _check_replay(env, obs, np.random.default_rng(seed))
+    finally:
+        signal.signal(signal.SIGPROF, previous)
+
+
+def _check_replay(env: MetaWorldEnv, obs: np.ndarray, rng: np.random.Generator) -> None:
+    """Steps restore to their observations after the environment has moved on to another episode."""
+    task_state = env.task_state
+    assert task_state is not None
+    states, observations = [], []
+    for _ in range(5):
+        states.append(env.physics_state())
+        observations.append(obs)
+        obs = env.step(rng.uniform(-1, 1, env.act_dim)).obs
+    env.reset()
+    for t in (0, 1, 4):
+        restored = env.observation_at(task_state, states[t], states[t - 1] if t else None)
+        np.testing.assert_array_equal(restored, observations[t])
