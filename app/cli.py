@@ -16,6 +16,7 @@ from app.config import ServeConfig
 from rune.config import ConfigError, TrainConfig
 from rune.experiment import ExperimentConfig
 from rune.offline import FitRewardConfig
+from rune.store import StoreError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +67,24 @@ def _teacher_error(command: str, config: TrainConfig) -> int | None:
         print(f"rune {command}: {error}", file=sys.stderr)
         return 2
     return None
+
+
+def resumed_train_config(config: TrainConfig, args: list[str]) -> TrainConfig:
+    """`rune train --resume`'s configuration: the run's stored one, with the options `args` gives.
+
+    The command line is parsed again with the stored configuration as its defaults, so an option
+    left out means "as the run was", not tyro's default; `RunDir.resumed_config` then refuses any
+    given option that differs from the stored run, unless it may change mid-run.
+
+    Raises:
+        StoreError: Nothing to resume, or a store that cannot be read; the message says what to do.
+    """
+    from rune.rundir import RunDir
+
+    files = RunDir(config.resolved_run_dir())
+    stored = files.stored_config(files.stored_run().config)
+    given: TrainConfig = tyro.cli(TrainConfig, args=args, default=stored, prog="rune train")
+    return dataclasses.replace(given, run_dir=files.path, resume=True)
 
 
 def _train(config: TrainConfig) -> int:
@@ -125,7 +144,14 @@ def main(argv: list[str] | None = None) -> None:
         "render": RenderArgs,
         "fit-reward": FitRewardConfig,
     }
+    argv = sys.argv[1:] if argv is None else argv
     args = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="rune")  # type: ignore[arg-type]
+    if isinstance(args, TrainConfig) and args.resume:
+        try:
+            args = resumed_train_config(args, argv[argv.index("train") + 1 :])
+        except StoreError as error:
+            print(f"rune train: {error}", file=sys.stderr)
+            sys.exit(2)
     handlers = {
         TrainConfig: _train,
         ExperimentConfig: _experiment,

@@ -422,29 +422,39 @@ def prepare(config: ServeConfig) -> ServeConfig:
         )
     if (busy := RunDir(run_dir).trainer_error()) is not None:
         raise FormError(str(busy))  # another rune serve or rune train is training this run
-    stored = None
-    if store_path(run_dir).exists():
+    if train.resume:
+        train = _stored_train(RunDir(run_dir))
+    elif store_path(run_dir).exists():
         # Only a resumed run is written to (and so upgraded, if its store is older); otherwise
         # this only looks, and leaves the directory as it found it.
-        with Store.open(run_dir, create=train.resume) as store:
-            stored = store.get_run(run_dir.name)
-    if train.resume:
-        if stored is None:
-            raise FormError(f"nothing to resume in {run_dir}: start it without --resume")
-        if not RunDir(run_dir).checkpoint.exists():
-            raise FormError(
-                f"{run_dir} holds a run that stopped before its first checkpoint, so it cannot be resumed:"
-                " remove the directory to start over, or pass another --run-dir"
-            )
-        train = config_from_stored(stored.config, run_dir)
-    elif stored is not None:
-        raise FormError(
-            f"{run_dir} already holds a run: add --resume to continue it, or pass another --run-dir"
-        )
+        with Store.open(run_dir, create=False) as store:
+            if store.get_run(run_dir.name) is not None:
+                raise FormError(
+                    f"{run_dir} already holds a run: add --resume to continue it, or pass another --run-dir"
+                )
     check_config(train)
     return dataclasses.replace(
         config, train=dataclasses.replace(train, run_dir=run_dir, resume=config.train.resume)
     )
+
+
+def _stored_train(files: RunDir) -> TrainConfig:
+    """The stored configuration of the run `rune serve --resume` continues.
+
+    Raises:
+        FormError: Nothing to resume, a store or stored configuration that cannot be read (the
+            message names it), or a run that stopped before its first checkpoint.
+    """
+    try:
+        stored = files.stored_run()
+        if not files.checkpoint.exists():
+            raise FormError(
+                f"{files.path} holds a run that stopped before its first checkpoint, so it cannot be"
+                " resumed: remove the directory to start over, or pass another --run-dir"
+            )
+        return config_from_stored(stored.config, files.path)
+    except StoreError as error:
+        raise FormError(str(error)) from None
 
 
 def startup_lines(app: App) -> list[str]:

@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Literal
 from rune import metrics
 from rune.config import PPO_METHODS, ConfigError, Method, TrainConfig, one_line, validate
 from rune.rundir import METRICS_CSV, RunDir, RunState
+from rune.store import StoreError
 
 if TYPE_CHECKING:
     from rune.train import LabellerFactory
@@ -613,7 +614,10 @@ def _pending(config: ExperimentConfig) -> tuple[list[TrainConfig], int]:
         if state == "restart":
             print(f"rune experiment: {run_dir} stopped before its first checkpoint: starting it again")
             shutil.rmtree(run_dir)
-        todo.append(cell_config(config, cell, resume=state == "resume"))
+        run = cell_config(config, cell, resume=state == "resume")
+        if state == "resume":  # as it was started: a changed --base is refused before anything trains
+            run = RunDir(run_dir).resumed_config(run, RunDir(run_dir).stored_run().config, flags="--base.")
+        todo.append(run)
     return todo, finished
 
 
@@ -652,7 +656,7 @@ def experiment_main(config: ExperimentConfig, labeller_factory: LabellerFactory)
     try:
         _check(config)
         failures = 0 if config.summary_only else _train(config, labeller_factory)
-    except (UnknownTaskError, ConfigError, RayClusterError) as error:
+    except (UnknownTaskError, ConfigError, RayClusterError, StoreError) as error:
         print(f"rune experiment: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

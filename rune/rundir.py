@@ -14,12 +14,14 @@ import dataclasses
 import fcntl
 import json
 import os
+import types
+import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from rune.config import TEACHER_OPTIONS, TrainConfig
-from rune.store import STORE_FILENAME, Store, StoreError
+from rune.config import TEACHER_OPTIONS, ConfigError, TrainConfig
+from rune.store import STORE_FILENAME, Run, Store, StoreError
 
 LOCK = "trainer.lock"
 """The lock file's name inside a run directory."""
@@ -85,7 +87,8 @@ class RunDir:
         """Whether the run is still to start, finished, resumable, or to start again from scratch.
 
         Reads the store without changing it; an empty or unreadable store counts as a run that
-        never got going.
+        never got going, unless a checkpoint says it did: then it is to resume (which upgrades an
+        older store, and names a damaged one), never to be started over and its labels lost.
         """
         if not self.store_file.exists():
             return "restart" if self.path.exists() else "new"
@@ -93,7 +96,7 @@ class RunDir:
             with Store.open(self.path, create=False) as store:
                 run = store.get_run(self.run_id)
         except StoreError:
-            return "restart"
+            return "resume" if self.checkpoint.exists() else "restart"
         if run is not None and run.status == "finished":
             return "finished"
         return "resume" if run is not None and self.checkpoint.exists() else "restart"
@@ -103,8 +106,90 @@ class RunDir:
 
         Resuming uses the configuration the run was started with, not whatever the command line
         says now; fields this version does not know are ignored, missing ones take their defaults.
+
+        Raises:
+            StoreError: The stored copy is not a configuration (a value of the wrong type).
         """
-        return dataclasses.replace(config_from_record(stored), run_dir=self.path)
+        try:
+            config = config_from_record(stored)
+        except (TypeError, ValueError) as error:
+            raise StoreError(
+                f"the configuration of run {self.run_id!r} in {self.store_file} is damaged ({error}): "
+                "restore the store from a copy, or start the run again in a new --run-dir"
+            ) from None
+        return dataclasses.replace(config, run_dir=self.path)
+
+    def stored_run(self) -> Run:
+        """The run this directory holds, for a resume: its store is opened (and upgraded) to read it.
+
+        Raises:
+            StoreError: No store, an empty or damaged one, or no run in it; the message says what to do.
+        """
+        if not self.store_file.is_file():
+            raise StoreError(f"nothing to resume in {self.path}: start it without --resume")
+        if self.store_file.stat().st_size == 0:
+            raise StoreError(
+                f"{self.store_file} is empty, so it holds no run to resume: restore it from a copy, or "
+                "start the run again in a new --run-dir"
+            )
+        with Store.open(self.path) as store:
+            run = store.get_run(self.run_id)
+        if run is None:
+            raise StoreError(f"nothing to resume in {self.path}: start it without --resume")
+        return run
+
+    def resumed_config(self, given: TrainConfig, stored: Mapping[str, Any], flags: str = "--") -> TrainConfig:
+        """What a resume of this run trains with: the stored configuration, with the options of
+        `given` that may change mid-run (`SAFE_ON_RESUME`).
+
+        Args:
+            given: The configuration the resume was asked with.
+            stored: The run's stored copy (`Run.config`).
+            flags: How the refusal names an option: `--` for `rune train`, `--base.` for a grid.
+
+        Raises:
+            ConfigError: `given` differs from the stored run in other options, each named (a resume
+                with those would not continue the run as it was); nothing is written.
+            StoreError: The stored copy is damaged.
+        """
+        config = self.stored_config(stored)
+        changed = config_changes(config, given)
+        if changed:
+            said = "; ".join(f"{flags}{name} {was}, not {now}" for name, (was, now) in changed.items())
+            raise ConfigError(
+                f"{self.path} was started with {said}: --resume continues a run as it was started, so "
+                "drop those options (or start a new run in a new --run-dir)"
+            )
+        safe = {name: getattr(given, name) for name in SAFE_ON_RESUME}
+        return dataclasses.replace(config, **safe, run_dir=self.path, resume=True)
+
+
+SAFE_ON_RESUME = ("threads", "threads_when_spent", "progress", "device")
+"""Options a resumed run may change: how fast and where it computes and what it prints, not what it
+computes or keeps (a checkpoint loads onto any device)."""
+
+
+def config_changes(stored: TrainConfig, given: TrainConfig) -> dict[str, tuple[Any, Any]]:
+    """Options (as flag names, `sac.hidden`) whose value in `given` differs from `stored`, with both
+    values; the run directory, `resume` and `SAFE_ON_RESUME` are not compared."""
+    ignored = {"run_dir", "resume", *SAFE_ON_RESUME}
+    was, now = _flat(config_record(stored)), _flat(config_record(given))
+    return {
+        name.replace("_", "-"): (was.get(name), now.get(name))
+        for name in now
+        if name.split(".")[0] not in ignored and was.get(name) != now.get(name)
+    }
+
+
+def _flat(record: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested record as one level, keys joined by `.`."""
+    flat: dict[str, Any] = {}
+    for key, value in record.items():
+        if isinstance(value, Mapping):
+            flat.update(_flat(value, f"{prefix}{key}."))
+        else:
+            flat[prefix + key] = value
+    return flat
 
 
 def config_record(config: TrainConfig) -> dict[str, Any]:
@@ -117,7 +202,12 @@ def config_from_record(stored: Mapping[str, Any]) -> TrainConfig:
     """Inverse of `config_record`: unknown fields are ignored, missing ones take their defaults.
 
     Records written while the teacher was a name beside five `teacher_*` options are read too.
+
+    Raises:
+        TypeError: `stored` is not a mapping, or holds a value of the wrong type for its field.
     """
+    if not isinstance(stored, Mapping):
+        raise TypeError(f"a configuration is a JSON object, not {type(stored).__name__}")
     if isinstance(stored.get("teacher"), str):
         stored = dict(stored)
         options = {key: stored.pop(f"teacher_{key}", None) for key in TEACHER_OPTIONS}
@@ -126,21 +216,59 @@ def config_from_record(stored: Mapping[str, Any]) -> TrainConfig:
     return config
 
 
-def _rebuild(default: Any, stored: Mapping[str, Any]) -> Any:
-    """`default` (a dataclass instance) with the values of `stored`, nested dataclasses included."""
+def _rebuild(default: Any, stored: Mapping[str, Any], prefix: str = "") -> Any:
+    """`default` (a dataclass instance) with the values of `stored`, nested dataclasses included;
+    a value that does not fit its field's type is a TypeError naming the field."""
+    hints = typing.get_type_hints(type(default))
     values = {}
     for field in dataclasses.fields(default):
         if field.name not in stored:
             continue
         current, value = getattr(default, field.name), stored[field.name]
+        if not _fits(value, hints[field.name]):
+            raise TypeError(
+                f"{prefix}{field.name}: {json.dumps(value)[:40]} is not {_name(hints[field.name])}"
+            )
         if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
-            value = _rebuild(current, value)
+            value = _rebuild(current, value, f"{prefix}{field.name}.")
         elif isinstance(current, tuple) and isinstance(value, list):
             value = tuple(value)  # JSON has no tuples
         elif isinstance(current, Path) and isinstance(value, str):
             value = Path(value)
         values[field.name] = value
     return dataclasses.replace(default, **values)
+
+
+def _name(hint: Any) -> str:
+    """A type as its annotation reads: `int`, `Literal['paper', 'mt1']`, `pathlib.Path | None`."""
+    return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
+
+
+def _fits(value: Any, hint: Any) -> bool:
+    """Whether a JSON value can stand for a field of type `hint` (a path is a string, a tuple a list)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Annotated:
+        return _fits(value, args[0])
+    if origin is Literal:
+        return value in args
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, arg) for arg in args)
+    if origin is tuple:
+        items = args[:1] * len(value) if args[-1:] == (Ellipsis,) else args
+        return isinstance(value, list) and len(items) == len(value) and all(map(_fits, value, items))
+    if dataclasses.is_dataclass(hint):
+        return isinstance(value, Mapping)
+    numbers = {
+        int: (int,),
+        float: (int, float),
+        bool: (bool,),
+        str: (str,),
+        Path: (str,),
+        type(None): (type(None),),
+    }
+    if hint in numbers:
+        return isinstance(value, numbers[hint]) and (hint is bool or not isinstance(value, bool))
+    return True  # a type this check does not know: the config's own checks judge it
 
 
 class RunLockedError(RuntimeError):

@@ -15,11 +15,15 @@ import abc
 import contextlib
 import dataclasses
 import pickle
+import signal
 import sqlite3
 import sys
+import threading
 import time
 import warnings
+import zipfile
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Generic, Literal, Protocol, TypeVar
 
 import numpy as np
@@ -95,6 +99,14 @@ class CheckpointError(RuntimeError):
     """A checkpoint that could not be written or read; the message says what to do."""
 
 
+class Stopped(Exception):
+    """The run was asked to stop (`rune train` got SIGTERM) and checkpointed where it stood."""
+
+
+StopSignal = threading.Event
+"""Set from outside (a signal handler) to have the loop checkpoint and raise `Stopped` at its next step."""
+
+
 class Agent(Policy, Protocol):
     """What the shared loop needs of an agent: acting, and its state for checkpoints."""
 
@@ -117,6 +129,26 @@ never stops for a whole pass (about 1 ms per thousand slots on two cores)."""
 
 EVAL_CLIP_EVENT = "eval-episode"
 """The event announcing a recorded evaluation episode: `"<segment id> <env step> solved|not solved"`."""
+
+
+_DAMAGED = (RuntimeError, ValueError, EOFError, KeyError, TypeError, AttributeError, IndexError)
+"""What reading a truncated, empty or wrong-shaped checkpoint or buffer raises (torch, numpy, and the
+state dicts' own checks)."""
+
+
+def _damaged(file: Path, error: BaseException) -> CheckpointError:
+    """One line naming a checkpoint file that cannot be read, and what to do."""
+    reason = one_line(error).split(". ")[0]  # torch's zip errors go on for four more sentences
+    return CheckpointError(
+        f"{file} cannot be read ({reason}): it is damaged or from another run; restore it from a copy, "
+        "or start the run again in a new --run-dir"
+    )
+
+
+def _missing(error: FileNotFoundError, run_dir: Path) -> CheckpointError:
+    return CheckpointError(
+        f"{error.filename} is missing, so {run_dir} cannot resume: start the run again in a new --run-dir"
+    )
 
 
 def _crossed(before: int, after: int, every: int) -> bool:
@@ -196,8 +228,12 @@ class RunLoop(abc.ABC, Generic[AgentT]):
 
     # The loop.
 
-    def run(self, progress_bar: bool) -> None:
-        """Train until the step budget is spent, then evaluate once more and checkpoint."""
+    def run(self, progress_bar: bool, stop: StopSignal | None = None) -> None:
+        """Train until the step budget is spent, then evaluate once more and checkpoint.
+
+        Raises:
+            Stopped: `stop` was set; the loop checkpointed between two steps first.
+        """
         from tqdm import tqdm
 
         p, c = self.progress, self.config
@@ -208,6 +244,10 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         if p.awaiting is not None:
             self.finish_session(p.awaiting)
         while p.env_step < c.steps:
+            if stop is not None and stop.is_set():
+                bar.close()
+                self.save_checkpoint()
+                raise Stopped(f"stopped at step {p.env_step} of {c.steps} with a checkpoint")
             if p.env_step >= self.next_check:
                 self.hold_while_paused()
                 if self.continuous:
@@ -354,28 +394,35 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         """Continue from the run directory's last checkpoint.
 
         Loading runs no code from the file (`weights_only`): a checkpoint is tensors and plain data.
+
+        Raises:
+            CheckpointError: A file is missing, damaged or from another run; the message names it.
         """
+        checkpoint, buffer = self.files.checkpoint, self.files.buffer
         try:
             with warnings.catch_warnings():  # torch warns of pickle protocols it may not read
                 warnings.simplefilter("ignore", UserWarning)
-                state = torch.load(self.files.checkpoint, map_location=self.device, weights_only=True)
-            self.buffer.load(self.files.buffer)
+                state = torch.load(checkpoint, map_location=self.device, weights_only=True)
+            self._restore(state)
         except FileNotFoundError as error:
-            raise CheckpointError(
-                f"{error.filename} is missing, so {self.run_dir} cannot resume: start the run again in a "
-                "new --run-dir"
-            ) from error
+            raise _missing(error, self.run_dir) from error
         except pickle.UnpicklingError as error:
             raise CheckpointError(
-                f"{self.files.checkpoint} cannot be read: it holds objects other than tensors and plain "
+                f"{checkpoint} cannot be read: it holds objects other than tensors and plain "
                 "data, so rune did not write it; nothing of it was run. Start the run again in a new "
                 "--run-dir"
             ) from error
-        except (RuntimeError, ValueError, EOFError, KeyError) as error:
-            raise CheckpointError(
-                f"{self.run_dir} holds a checkpoint this version cannot read ({one_line(error)}): start the "
-                "run again in a new --run-dir"
-            ) from error
+        except _DAMAGED as error:
+            raise _damaged(checkpoint, error) from error
+        try:
+            self.buffer.load(buffer)
+        except FileNotFoundError as error:
+            raise _missing(error, self.run_dir) from error
+        except (*_DAMAGED, zipfile.BadZipFile) as error:
+            raise _damaged(buffer, error) from error
+
+    def _restore(self, state: Any) -> None:
+        """Take up the counters, models and generator of a loaded checkpoint."""
         stored = state["progress"]  # checkpoints from before `pretrained` ended it with the first session
         self.progress = Progress(**{"pretrained": stored["sessions_trained"] > 0, **stored})
         self.agent.load_state_dict(state["agent"])
@@ -551,7 +598,7 @@ class RunTrainer(Protocol):
 
     def save_checkpoint(self) -> None: ...
 
-    def run(self, progress_bar: bool) -> None: ...
+    def run(self, progress_bar: bool, stop: StopSignal | None = None) -> None: ...
 
 
 TrainerFactory = Callable[[TrainConfig, Store, str, Labeller | None], RunTrainer]
@@ -587,8 +634,12 @@ def _intrinsic_for(
     return make_intrinsic(name, obs_dim, act_dim, device, generator, **options)
 
 
-def _open_run(config: TrainConfig, store: Store) -> str:
-    """Create the run in its store, or check that a resumed one matches; return its id."""
+def _open_run(config: TrainConfig, store: Store) -> tuple[str, TrainConfig]:
+    """Create the run in its store, or find the one to resume; its id and the configuration to train.
+
+    A resume trains the stored configuration (`RunDir.resumed_config`) and writes nothing here: a
+    refused one leaves the run as it was.
+    """
     files = RunDir(config.resolved_run_dir())
     run_id = files.run_id
     run = store.get_run(run_id)
@@ -596,19 +647,18 @@ def _open_run(config: TrainConfig, store: Store) -> str:
     if config.resume:
         if run is None or not checkpointed:
             raise StoreError(f"nothing to resume in {config.resolved_run_dir()}: start it without --resume")
-        store.set_run_status(run_id, "running")
-        return run_id
+        return run_id, files.resumed_config(config, run.config)
     if run is not None and not checkpointed and store.last_session(run_id) is None:
         # Killed before its first checkpoint: nothing was trained or asked, so it starts afresh.
         store.set_run_status(run_id, "running")
-        return run_id
+        return run_id, config
     if run is not None:
         raise StoreError(
             f"{config.resolved_run_dir()} already holds run {run_id!r}: pass --resume, or another --run-dir"
         )
     store.create_run(run_id, config_record(config))
     store.set_run_status(run_id, "running")
-    return run_id
+    return run_id, config
 
 
 LabellerFactory = Callable[[TrainConfig, Store, str], Labeller | None]
@@ -616,8 +666,14 @@ LabellerFactory = Callable[[TrainConfig, Store, str], Labeller | None]
 store). The launcher passes the scripted teachers' (`teachers.labeller_for`); the library knows none."""
 
 
-def run_training(config: TrainConfig, labeller_factory: LabellerFactory) -> None:
-    """Run (or resume) `config` to completion; errors are recorded in the store and re-raised."""
+def run_training(
+    config: TrainConfig, labeller_factory: LabellerFactory, stop: StopSignal | None = None
+) -> None:
+    """Run (or resume) `config` to completion; errors are recorded in the store and re-raised.
+
+    Raises:
+        Stopped: `stop` was set: the run checkpointed and is `paused`, for `--resume` to continue.
+    """
     check_task(config.task)
     validate(config)
     for note in advice(config):
@@ -631,24 +687,48 @@ def run_training(config: TrainConfig, labeller_factory: LabellerFactory) -> None
     retain_freed_memory()
     # The lock comes first: a second trainer is refused before it touches the run's status.
     with RunDir(run_dir).lock(), Store.open(run_dir) as store:
-        run_id = _open_run(config, store)
+        run_id, config = _open_run(config, store)
+        trainer = _start(config, store, run_id, labeller_factory)
         try:
-            trainer = TRAINERS[config.algo](config, store, run_id, labeller_factory(config, store, run_id))
-            if config.resume:
-                trainer.load_checkpoint()
-            else:
-                trainer.save_checkpoint()  # so that a run killed at any moment can be resumed
-            trainer.run(progress_bar=config.progress)
+            trainer.run(progress_bar=config.progress, stop=stop)
             store.set_run_status(run_id, "finished")
+        except Stopped:
+            store.set_run_status(run_id, "paused")  # not failed: `--resume` continues it
+            raise
         except BaseException as error:
             _record_error(store, run_id, error)
             raise
 
 
-def _record_error(store: Store, run_id: str, error: BaseException) -> None:
-    """Mark the run failed with `error`; a store that cannot be written (a full disk) keeps it running."""
+def _start(config: TrainConfig, store: Store, run_id: str, labeller_factory: LabellerFactory) -> RunTrainer:
+    """The run's trainer: checkpointed at once when new (so a run killed at any moment can be
+    resumed), or from its checkpoint on a resume, which then marks the run `running` again.
+
+    A checkpoint that cannot be read refuses the resume: its line becomes the run's last error and
+    the run keeps its status, since nothing of it ran.
+    """
+    try:
+        trainer = TRAINERS[config.algo](config, store, run_id, labeller_factory(config, store, run_id))
+        if not config.resume:
+            trainer.save_checkpoint()
+            return trainer
+    except BaseException as error:
+        _record_error(store, run_id, error)
+        raise
+    try:
+        trainer.load_checkpoint()
+    except CheckpointError as error:
+        _record_error(store, run_id, error, fail=False)
+        raise
+    store.set_run_status(run_id, "running")
+    return trainer
+
+
+def _record_error(store: Store, run_id: str, error: BaseException, fail: bool = True) -> None:
+    """Mark the run failed with `error` (`fail=False`: only record it); a store that cannot be written
+    (a full disk) keeps it as it was."""
     with contextlib.suppress(StoreError, sqlite3.Error, OSError):  # the error still reaches the caller
-        store.set_error(run_id, one_line(error))
+        store.set_error(run_id, one_line(error), fail=fail)
 
 
 def train_main(config: TrainConfig, labeller_factory: LabellerFactory) -> int:
@@ -656,8 +736,13 @@ def train_main(config: TrainConfig, labeller_factory: LabellerFactory) -> int:
     if config.teacher.human:
         print("rune train: --teacher human needs people: use `rune serve` for that", file=sys.stderr)
         return 2
+    stop = StopSignal()
+    previous = _on_sigterm(stop.set)
     try:
-        run_training(config, labeller_factory)
+        run_training(config, labeller_factory, stop)
+    except Stopped as stopped:
+        print(f"rune train: {stopped}; continue with --resume", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except (UnknownTaskError, ConfigError, StoreError, RunLockedError, CheckpointError) as error:
         print(f"rune train: {error}", file=sys.stderr)
         return 2
@@ -670,4 +755,15 @@ def train_main(config: TrainConfig, labeller_factory: LabellerFactory) -> int:
     except KeyboardInterrupt:
         print("rune train: interrupted; continue with --resume", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return 0
+
+
+def _on_sigterm(handler: Callable[[], None]) -> Any:
+    """Call `handler` on SIGTERM (a service manager, `kill`) instead of dying at once; the handler
+    it replaces, or None where signals cannot be caught (not the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, lambda signum, frame: handler())

@@ -26,6 +26,7 @@ from rune.experiment import (
     smallest_budgets,
     summary_table,
 )
+from rune.rundir import config_record
 from rune.store import Store
 from teachers import labeller_for
 
@@ -82,10 +83,11 @@ def test_a_failing_cell_on_ray_is_reported_and_summarised_as_unfinished(
 ) -> None:
     pytest.importorskip("ray")
     run_dir = tmp_path / "reach-v3" / "pebble-f15-s0"
+    config = _grid(tmp_path, methods=("pebble",), ray_address="local")
     with Store.open(run_dir) as store:
-        store.create_run(run_dir.name, {})
+        store.create_run(run_dir.name, config_record(cell_config(config, grid(config)[0], resume=False)))
     (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")  # so the cell resumes, and fails
-    assert experiment_main(_grid(tmp_path, methods=("pebble",), ray_address="local"), labeller_for) == 1
+    assert experiment_main(config, labeller_for) == 1
     out, err = capsys.readouterr()
     assert "[1/1] reach-v3/pebble-f15-s0 failed: " in out
     assert "| reach-v3 | 15 | PEBBLE | – | – | – | 0/1 |" in out

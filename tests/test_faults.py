@@ -70,7 +70,7 @@ def test_resume_with_the_buffer_missing_says_so(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     assert _train(run_dir, "--steps", "300").returncode == 0
     (run_dir / "buffer.npz").unlink()
-    _one_line_error(_train(run_dir, "--resume"), "buffer.npz is missing")
+    _one_line_error(_train(run_dir, "--steps", "300", "--resume"), "buffer.npz is missing")
 
 
 def test_a_second_trainer_on_one_run_is_refused_and_leaves_the_first_running(tmp_path: Path) -> None:

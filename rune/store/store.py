@@ -179,8 +179,20 @@ def _to_labelled(row: sqlite3.Row) -> LabelledQuery:
     return LabelledQuery(query, label)
 
 
-def _to_run(row: sqlite3.Row) -> Run:
-    return Run(**{**dict(row), "config": json.loads(row["config"])})
+def _to_run(row: sqlite3.Row, file: Path) -> Run:
+    try:
+        config = json.loads(row["config"])
+    except (TypeError, ValueError) as error:
+        config = error
+    if not isinstance(config, dict):  # a record nobody wrote through `create_run`
+        problem = (
+            config if isinstance(config, Exception) else f"a JSON {type(config).__name__}, not an object"
+        )
+        raise StoreError(
+            f"the configuration of run {row['id']!r} in {file} is damaged ({problem}): restore the store "
+            "from a copy, or start the run again in a new --run-dir"
+        )
+    return Run(**{**dict(row), "config": config})
 
 
 def _to_segment(row: sqlite3.Row) -> Segment:
@@ -320,11 +332,11 @@ class Store:
     def get_run(self, run_id: str) -> Run | None:
         """The run with this id, or None."""
         row = self._one("SELECT * FROM runs WHERE id = ?", [run_id])
-        return None if row is None else _to_run(row)
+        return None if row is None else _to_run(row, self.path)
 
     def runs(self) -> list[Run]:
         """Every run in the store, oldest first."""
-        return [_to_run(row) for row in self._all("SELECT * FROM runs ORDER BY created_at, id")]
+        return [_to_run(row, self.path) for row in self._all("SELECT * FROM runs ORDER BY created_at, id")]
 
     def _update_run(self, run_id: str, assignments: str, params: list[Any]) -> None:
         with self.transaction():
@@ -341,10 +353,16 @@ class Store:
         """Record that the trainer is alive now."""
         self._update_run(run_id, "heartbeat = ?", [_iso(time.time())])
 
-    def set_error(self, run_id: str, message: str) -> None:
-        """Mark the run failed with `message`, also logged as an `error` event."""
+    def set_error(self, run_id: str, message: str, *, fail: bool = True) -> None:
+        """Mark the run failed with `message`, also logged as an `error` event.
+
+        With `fail=False` the message is recorded as the run's last error and its status is left as
+        it was: a resume that was refused (a damaged checkpoint, another trainer holding the run)
+        did not end the run.
+        """
+        status = "'failed'" if fail else "status"
         with self.transaction():
-            self._update_run(run_id, "status = 'failed', last_error = ?", [message])
+            self._update_run(run_id, f"status = {status}, last_error = ?", [message])
             self.add_event(run_id, "error", message)
 
     # Segments.
