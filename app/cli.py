@@ -87,10 +87,23 @@ def resumed_train_config(config: TrainConfig, args: list[str]) -> TrainConfig:
     return dataclasses.replace(given, run_dir=files.path, resume=True)
 
 
+def with_preset(config: TrainConfig, defaults: TrainConfig) -> TrainConfig:
+    """A new run's configuration with its `--preset` applied (a resumed run keeps its stored one)."""
+    from rune.presets import apply_preset
+
+    if config.resume:
+        return config
+    config, notes = apply_preset(config, defaults)
+    for note in notes:
+        print(f"rune: note: {note}", file=sys.stderr)
+    return config
+
+
 def _train(config: TrainConfig) -> int:
     from rune.train import train_main
     from teachers import labeller_for
 
+    config = with_preset(config, TrainConfig())
     return _teacher_error("train", config) or train_main(config, labeller_for)
 
 
@@ -102,8 +115,10 @@ def _experiment(config: ExperimentConfig) -> int:
 
 
 def _serve(config: ServeConfig) -> int:
+    from app.config import SITTING_RUN
     from app.server import serve_main
 
+    config = dataclasses.replace(config, train=with_preset(config.train, SITTING_RUN))
     return _teacher_error("serve", config.train) or serve_main(config)
 
 

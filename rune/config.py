@@ -23,6 +23,10 @@ ScheduleKind = Literal["sessions", "continuous"]
 """When labels are asked: in the paper's feedback sessions, or continuously ahead of people
 (`rune.schedule` says how)."""
 
+Preset = Literal["none", "paper"]
+"""`none`: the options as given; `paper`: the RUNE paper's scripts' settings for the task and label
+budget (`rune.presets` has the table)."""
+
 PPO_METHODS: tuple[Method, ...] = ("rune", "pebble")
 """Methods PrefPPO supports (the paper compares PrefPPO with and without RUNE)."""
 
@@ -65,7 +69,8 @@ TEACHER_OPTIONS = tuple(field.name for field in dataclasses.fields(TeacherConfig
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """A PEBBLE/RUNE run. Defaults follow the paper's tables (door-close, 1000 labels)."""
+    """A PEBBLE/RUNE run. Defaults follow the paper's tables and its door-close script (1000 labels);
+    `--preset paper` takes the script of the run's own task."""
 
     task: str = "door-close-v3"
     """MetaWorld v3 task name."""
@@ -81,6 +86,11 @@ class TrainConfig:
     """Who labels, and the scripted teacher's parameters."""
     feedback: int = 1000
     """Total label budget."""
+    preset: Preset = "none"
+    """`paper`: the RUNE paper's run script for the task, from the one of the nearest label budget,
+    sets `--steps`, `--session-size`, `--session-interval`, `--unsup-steps` (`--ppo.unsup-steps`),
+    `--rho` and `--schedule sessions`, except those given other values here; tasks the paper did not
+    run keep the defaults."""
     steps: int = 500_000
     """Environment steps in all, seed and pre-training steps included."""
     seed: int = 0

@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Literal
 
 from rune import metrics
 from rune.config import PPO_METHODS, ConfigError, Method, TrainConfig, one_line, validate
+from rune.presets import apply_preset
 from rune.rundir import METRICS_CSV, RunDir, RunState
 from rune.store import StoreError
 
@@ -184,10 +185,11 @@ def grid(config: ExperimentConfig) -> list[Cell]:
 
 
 def cell_config(config: ExperimentConfig, cell: Cell, resume: bool) -> TrainConfig:
-    """The `TrainConfig` of one cell: the base options, its techniques' and its own."""
+    """The `TrainConfig` of one cell: the base options, its techniques' and its own, then the
+    settings `--base.preset` takes from the cell's task and budget."""
     threads = config.base.threads or max(1, (os.cpu_count() or 1) // max(1, config.workers))
     options = {name: value for t in cell.techniques for name, value in TECHNIQUES[t].items()}
-    return dataclasses.replace(
+    run = dataclasses.replace(
         config.base,
         **options,  # type: ignore[arg-type]
         task=cell.task,
@@ -200,6 +202,7 @@ def cell_config(config: ExperimentConfig, cell: Cell, resume: bool) -> TrainConf
         progress=False,
         threads=threads,
     )
+    return apply_preset(run)[0]
 
 
 def cell_state(run_dir: Path) -> RunState:
@@ -527,6 +530,24 @@ def base_uses(base: TrainConfig, options: dict[str, object]) -> bool:
     return all(getattr(base, name) == value for name, value in options.items())
 
 
+def ran_on(config: ExperimentConfig) -> str:
+    """What the grid's runs ran with, from their stored configurations: the preset and the versions
+    of what their results depend on (each distinct combination once)."""
+    combinations = set()
+    for cell in grid(config):
+        files = RunDir(cell.run_dir(config.out))
+        if not files.store_file.is_file():
+            continue
+        try:
+            record = files.stored_run().config
+        except StoreError:
+            continue
+        versions = record.get("versions")
+        ran = ", ".join(f"{name} {v}" for name, v in versions.items()) if versions else "no versions recorded"
+        combinations.add(f"preset `{record.get('preset', 'none')}`, {ran}")
+    return "Ran with " + "; ".join(sorted(combinations)) + "." if combinations else "No run has started yet."
+
+
 def write_summary(config: ExperimentConfig) -> str:
     """Write OUT/summary.md and OUT/curves/*.png from the run directories; return the markdown."""
     results = collect_results(config)
@@ -546,6 +567,8 @@ def write_summary(config: ExperimentConfig) -> str:
             f" training success is the share of training episodes that succeeded over the same span. Each "
             f"cell is the mean ± sample std over its finished seeds (the Seeds column); teacher "
             f"`{base.teacher.name}`.{also}",
+            "",
+            ran_on(config),
             "",
             summary_table(results),
             "",
@@ -597,8 +620,13 @@ def _check(config: ExperimentConfig) -> None:
     cells = grid(config)
     if not cells:
         raise ConfigError("the grid is empty: give at least one task, algo, method, variant, budget and seed")
+    notes = set()
     for cell in cells:
-        validate(cell_config(config, cell, resume=False))
+        run = cell_config(config, cell, resume=False)
+        validate(run)
+        notes.update(apply_preset(run)[1])  # the preset already applied: what the base changed
+    for note in sorted(notes):
+        print(f"rune experiment: note: {note}", file=sys.stderr)
 
 
 def _pending(config: ExperimentConfig) -> tuple[list[TrainConfig], int]:

@@ -198,6 +198,29 @@ def config_record(config: TrainConfig) -> dict[str, Any]:
     return record
 
 
+RECORDED_VERSIONS = ("metaworld", "mujoco", "torch", "numpy", "rune-hitl")
+"""Distributions whose versions a run's results depend on, stored beside its configuration."""
+
+
+def software_versions() -> dict[str, str]:
+    """The installed version of each of `RECORDED_VERSIONS` ("unknown" where it has no metadata)."""
+    from importlib import metadata
+
+    versions = {}
+    for name in RECORDED_VERSIONS:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "unknown"
+    return versions
+
+
+def new_run_record(config: TrainConfig) -> dict[str, Any]:
+    """What a new run's store keeps of it: `config_record`, and under `versions` what it runs on
+    (`config_from_record` ignores the extra key)."""
+    return {**config_record(config), "versions": software_versions()}
+
+
 def config_from_record(stored: Mapping[str, Any]) -> TrainConfig:
     """Inverse of `config_record`: unknown fields are ignored, missing ones take their defaults.
 

@@ -40,7 +40,7 @@ from rune.files import atomic_write
 from rune.intrinsic import ExponentialDecay, IntrinsicReward, StateEntropyReward, make_intrinsic
 from rune.metrics import MetricsLog
 from rune.reward_model import RewardEnsemble, RewardTrainStats
-from rune.rundir import RunDir, RunLockedError, config_record
+from rune.rundir import RunDir, RunLockedError, new_run_record
 from rune.runtime import retain_freed_memory
 from rune.sac import SAC, Batch
 from rune.schedule import Schedule
@@ -656,7 +656,7 @@ def _open_run(config: TrainConfig, store: Store) -> tuple[str, TrainConfig]:
         raise StoreError(
             f"{config.resolved_run_dir()} already holds run {run_id!r}: pass --resume, or another --run-dir"
         )
-    store.create_run(run_id, config_record(config))
+    store.create_run(run_id, new_run_record(config))
     store.set_run_status(run_id, "running")
     return run_id, config
 

@@ -73,6 +73,8 @@ def test_two_cell_grid_runs_then_skips_finished_cells(
     assert "| reach-v3 | 15 | PEBBLE + RUNE |" in summary and "| reach-v3 | 15 | PEBBLE |" in summary
     assert "1/1 |" in summary and "![reach-v3-f15](curves/reach-v3-f15.png)" in summary
     assert "Every run also has" not in summary  # no technique in --base
+    ran_with = next(line for line in summary.splitlines() if line.startswith("Ran with preset `none`, "))
+    assert "metaworld 3.1.1" in ran_with and "mujoco 3.3.0" in ran_with and "torch 2." in ran_with
     assert (tmp_path / "curves" / "reach-v3-f15.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert experiment_main(config, labeller_for) == 0
     assert "0 runs to train, 2 already finished" in capsys.readouterr().out
