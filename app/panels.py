@@ -179,10 +179,10 @@ class ControlsView:
                 self._beta0.value,
                 self._rho.value,
             )
+            self.app.start_new_run(config)
         except FormError as error:
             self._form_message.content = f"**Not started:** {plain(error)}"
             return
-        self.app.start_new_run(config)
         self._form_message.content = f"Starting **{plain(config.resolved_run_dir().name)}**…"
 
     # The monitor's tick.

@@ -5,8 +5,9 @@
 - the viser server behind the access checks of `app.access` (a labeller and an operator token
   per launch), one `Tab` per browser tab, built in `on_client_connect`; only the operator's tabs
   get the Run tab (pause, downloads, new runs, resume);
-- the run it serves (`ActiveRun`: configuration and store) and the trainer process training it,
-  started through a `TrainerLauncher` (None: the app trains nothing, e.g. in tests);
+- the run it serves (`ActiveRun`: configuration and store), whose lock it holds from before
+  anything of the run starts (`claim_run`), and the trainer process training it, started through a
+  `TrainerLauncher` and handed the lock (None: the app trains nothing, e.g. in tests);
 - three threads besides viser's: the clip worker (renders pairs ahead), the monitor (reads a
   snapshot of the run twice a second, watches the trainer process, refreshes every tab) and a
   one-thread job queue for what a button asks but takes long (a new run, resume, an export).
@@ -14,6 +15,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import secrets
@@ -55,7 +57,7 @@ from app.trainer_process import (
 )
 from rune.config import TrainConfig
 from rune.render import select_backend
-from rune.rundir import RunDir
+from rune.rundir import LOCK, RunDir, RunLock, RunLockedError
 from rune.store import Store, StoreError, store_path
 
 log = logging.getLogger(__name__)
@@ -108,10 +110,20 @@ class Tab:
 class App:
     """The labelling app: viser server, per-tab views, clip worker, trainer process, monitor."""
 
-    def __init__(self, config: ServeConfig, launcher: TrainerLauncher | None = SpawnedTrainer) -> None:
-        """Prepare the app for `config` (its `train.run_dir` set); `start` starts it."""
+    def __init__(
+        self,
+        config: ServeConfig,
+        launcher: TrainerLauncher | None = SpawnedTrainer,
+        lock: RunLock | None = None,
+    ) -> None:
+        """Prepare the app for `config` (its `train.run_dir` set); `start` starts it.
+
+        `lock` is the run's lock when the caller took it already (`serve_main` does, before it
+        reads the store); otherwise `start` takes it. The app gives it back in `stop`.
+        """
         self.config = config
         self._launcher = launcher
+        self._run_lock = lock
         self.tokens = AccessTokens.generate()
         """This launch's labeller and operator tokens."""
         self.problems = ProblemLog(log)
@@ -143,7 +155,14 @@ class App:
     # Life cycle.
 
     def start(self) -> None:
-        """Open the run's store, start the trainer, the clip worker, the monitor and the server."""
+        """Take the run's lock, open its store, start the trainer, clip worker, monitor and server.
+
+        Raises:
+            FormError: The run directory is a file or cannot be made.
+            RunLockedError: Another live process trains the run.
+        """
+        if self._run_lock is None:
+            self._run_lock = claim_run(self.config.train.resolved_run_dir())
         self._open(self.config.train)
         self._start_trainer(self.config.train)
         logging.getLogger("websockets.server").addFilter(self._quiet)
@@ -192,6 +211,8 @@ class App:
             self._trainer.stop()  # the monitor has stopped: this exit is not recorded as a death
         for store in self._stores:
             store.close()
+        if self._run_lock is not None:  # last: nobody else may train the run before its trainer is gone
+            self._run_lock.release()
 
     # The run and its trainer.
 
@@ -213,7 +234,7 @@ class App:
     def _start_trainer(self, config: TrainConfig) -> None:
         if self._launcher is None:
             return
-        trainer = self._launcher(config)
+        trainer = self._launcher(config, self._run_lock)
         with self._lock:
             self._trainer, self._exit_seen, self._problem = trainer, False, None
 
@@ -257,10 +278,19 @@ class App:
         self._jobs.submit(self._start_trainer, dataclasses.replace(run.config, resume=True))
 
     def start_new_run(self, config: TrainConfig) -> None:
-        """Stop the trainer and start `config` in its own run directory (in the job thread)."""
-        self._jobs.submit(self._switch_run, config)
+        """Stop the trainer and start `config` in its own run directory (in the job thread).
 
-    def _switch_run(self, config: TrainConfig) -> None:
+        Raises:
+            FormError: The new run's directory cannot be locked (another process trains it, or it
+                cannot be made); the current run goes on.
+        """
+        try:
+            lock = claim_run(config.resolved_run_dir())
+        except RunLockedError as error:
+            raise FormError(str(error)) from None
+        self._jobs.submit(self._switch_run, config, lock)
+
+    def _switch_run(self, config: TrainConfig, lock: RunLock) -> None:
         name = config.resolved_run_dir().name
         with self._lock:
             self._busy, old, trainer = f"Starting the run {plain(name)}…", self.active, self._trainer
@@ -271,6 +301,10 @@ class App:
             run = old.store.get_run(old.run_id)
             if run is not None and run.status == "running":  # stopped here: `--resume` continues it
                 old.store.set_run_status(old.run_id, "paused")
+            with self._lock:
+                previous, self._run_lock = self._run_lock, lock
+            if previous is not None:
+                previous.release()
             self._open(config)
             self._start_trainer(config)
         except Exception as error:
@@ -420,8 +454,6 @@ def prepare(config: ServeConfig) -> ServeConfig:
             f"--run-dir {run_dir} is a file: pass a directory (the app keeps the run's store,"
             " checkpoints and clips in it)"
         )
-    if (busy := RunDir(run_dir).trainer_error()) is not None:
-        raise FormError(str(busy))  # another rune serve or rune train is training this run
     if train.resume:
         train = _stored_train(RunDir(run_dir))
     elif store_path(run_dir).exists():
@@ -475,6 +507,46 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+def claim_run(run_dir: Path) -> RunLock:
+    """`run_dir`'s lock, taken (the directory made if need be): a launch takes it before anything.
+
+    Of two launches on one run, the second is refused here, before it reads the store, prints an
+    address or starts a trainer; the first hands the lock to its trainer child.
+
+    Raises:
+        FormError: The path is a file, or the directory cannot be made.
+        RunLockedError: Another live process trains the run; the message names that process.
+    """
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FormError(
+            f"--run-dir {run_dir} is a file: pass a directory (the app keeps the run's store,"
+            " checkpoints and clips in it)"
+        )
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise FormError(f"cannot make --run-dir {run_dir}: {error.strerror or error}") from None
+    lock = RunDir(run_dir).lock()
+    lock.acquire()
+    return lock
+
+
+def _claim_and_prepare(config: ServeConfig) -> tuple[ServeConfig, RunLock]:
+    """`prepare(config)` under the run's lock; a refused launch leaves no directory it made."""
+    run_dir = config.train.resolved_run_dir()
+    made = not run_dir.exists()
+    lock = claim_run(run_dir)
+    try:
+        return prepare(config), lock
+    except BaseException:
+        if made:
+            with contextlib.suppress(OSError):
+                (run_dir / LOCK).unlink()
+                run_dir.rmdir()
+        lock.release()
+        raise
+
+
 def serve_main(config: ServeConfig) -> int:
     """`rune serve`: run the app until Ctrl-C; 2 with a one-line message on bad options."""
     # MuJoCo fixes its GL backend at its first import, and checking the task imports MetaWorld.
@@ -482,13 +554,13 @@ def serve_main(config: ServeConfig) -> int:
     logging.basicConfig(level=logging.WARNING, format="rune serve: %(message)s")
     logging.getLogger("app").setLevel(logging.INFO)
     try:
-        config = prepare(config)
-    except (FormError, StoreError) as error:
+        config, lock = _claim_and_prepare(config)
+    except (FormError, StoreError, RunLockedError) as error:
         print(f"rune serve: {error}", file=sys.stderr)
         return 2
     # SIGTERM (a service manager, `kill`) stops the app as Ctrl-C does: the trainer child with it.
     signal.signal(signal.SIGTERM, _interrupt)
-    app = App(config)
+    app = App(config, lock=lock)
     try:
         app.start()
         for line in startup_lines(app):

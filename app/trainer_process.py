@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from rune.config import TrainConfig
-from rune.rundir import RunDir
+from rune.rundir import RunDir, RunLock
 
 
 class TrainerHandle(Protocol):
@@ -37,8 +37,9 @@ class TrainerHandle(Protocol):
         ...
 
 
-TrainerLauncher = Callable[[TrainConfig], TrainerHandle]
-"""Starts a trainer for a run configuration; `App` takes one so tests can swap it."""
+TrainerLauncher = Callable[[TrainConfig, RunLock | None], TrainerHandle]
+"""Starts a trainer for a run configuration, handing it the run's lock (held by the app; None: the
+trainer takes it itself); `App` takes one so tests can swap it."""
 
 
 PARENT_POLL_SECONDS = 1.0
@@ -68,8 +69,9 @@ PR_SET_PDEATHSIG = 1
 """prctl(2)'s option that asks for a signal when the parent process dies."""
 
 
-def train_in_child(config: TrainConfig) -> None:
-    """The child process's entry point: run or resume `config` to its end."""
+def train_in_child(config: TrainConfig, lock: RunLock | None = None) -> None:
+    """The child process's entry point: run or resume `config` to its end (`lock`: the run's lock,
+    held by the server that started this process and handed to it)."""
     parent = multiprocessing.parent_process()
     if parent is not None and parent.pid is not None:
         exit_with_parent(parent.pid)
@@ -89,16 +91,24 @@ def train_in_child(config: TrainConfig) -> None:
     from teachers import labeller_for
 
     # The app shows the trainer's progress; a progress bar would only scroll the server's terminal.
-    run_training(dataclasses.replace(config, progress=False), labeller_for)
+    run_training(dataclasses.replace(config, progress=False), labeller_for, lock=lock)
 
 
 class SpawnedTrainer:
     """A trainer in a `multiprocessing` child started with `spawn`."""
 
-    def __init__(self, config: TrainConfig, target: Callable[[TrainConfig], None] = train_in_child) -> None:
-        """Start `target(config)` (by default `train_in_child`) in a new process."""
+    def __init__(
+        self,
+        config: TrainConfig,
+        lock: RunLock | None = None,
+        target: Callable[[TrainConfig, RunLock | None], None] = train_in_child,
+    ) -> None:
+        """Start `target(config, lock)` (by default `train_in_child`) in a new process.
+
+        A held `lock` arrives in the child held: the run stays locked until both have let go.
+        """
         context = multiprocessing.get_context("spawn")
-        self.process = context.Process(target=target, args=(config,), name="rune-trainer", daemon=True)
+        self.process = context.Process(target=target, args=(config, lock), name="rune-trainer", daemon=True)
         self.process.start()
 
     @property

@@ -17,6 +17,7 @@ import os
 import types
 import typing
 from collections.abc import Mapping
+from multiprocessing import reduction
 from pathlib import Path
 from typing import Any, Literal
 
@@ -72,16 +73,6 @@ class RunDir:
     def lock(self) -> RunLock:
         """The trainer lock (take it with `with`)."""
         return RunLock(self.path)
-
-    def trainer_error(self) -> RunLockedError | None:
-        """The error a new trainer would meet because a live process trains this run, else None."""
-        if not (self.path / LOCK).exists():
-            return None
-        try:
-            with self.lock():
-                return None
-        except RunLockedError as error:
-            return error
 
     def state(self) -> RunState:
         """Whether the run is still to start, finished, resumable, or to start again from scratch.
@@ -299,11 +290,27 @@ class RunLockedError(RuntimeError):
 
 
 class RunLock:
-    """Held while a process trains the run in `run_dir`; use as a context manager."""
+    """Held while a process trains the run in `run_dir`; use as a context manager.
+
+    A launcher that starts its trainer in a child process (`rune serve`) takes the lock before it
+    starts anything and hands it to the child: a held lock passed to a `multiprocessing` child
+    arrives there held, as the same open file, so the run stays locked until both processes have
+    let go (or died), and the pid in the file stays the launcher's, the process a person stops.
+    """
 
     def __init__(self, run_dir: Path) -> None:
         self.path = run_dir / LOCK
         self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        """Whether this process holds the lock through this object."""
+        return self._fd is not None
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        if self._fd is None:
+            return RunLock, (self.path.parent,)
+        return _handed_lock, (self.path.parent, reduction.DupFd(self._fd))
 
     def acquire(self) -> None:
         """Take the lock, or raise `RunLockedError` naming the live holder."""
@@ -328,8 +335,16 @@ class RunLock:
             self._fd = None
 
     def __enter__(self) -> RunLock:
-        self.acquire()
+        if self._fd is None:  # a lock handed over held is not taken again
+            self.acquire()
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.release()
+
+
+def _handed_lock(run_dir: Path, handed: Any) -> RunLock:
+    """A `RunLock` unpickled in the child it was handed to: held, through the launcher's open file."""
+    lock = RunLock(run_dir)
+    lock._fd = handed.detach()
+    return lock

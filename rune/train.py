@@ -40,7 +40,7 @@ from rune.files import atomic_write
 from rune.intrinsic import ExponentialDecay, IntrinsicReward, StateEntropyReward, make_intrinsic
 from rune.metrics import MetricsLog
 from rune.reward_model import RewardEnsemble, RewardTrainStats
-from rune.rundir import RunDir, RunLockedError, new_run_record
+from rune.rundir import RunDir, RunLock, RunLockedError, new_run_record
 from rune.runtime import retain_freed_memory
 from rune.sac import SAC, Batch
 from rune.schedule import Schedule
@@ -667,7 +667,10 @@ store). The launcher passes the scripted teachers' (`teachers.labeller_for`); th
 
 
 def run_training(
-    config: TrainConfig, labeller_factory: LabellerFactory, stop: StopSignal | None = None
+    config: TrainConfig,
+    labeller_factory: LabellerFactory,
+    stop: StopSignal | None = None,
+    lock: RunLock | None = None,
 ) -> None:
     """Run (or resume) `config` to completion; errors are recorded in the store and re-raised.
 
@@ -685,8 +688,9 @@ def run_training(
     if config.threads:
         torch.set_num_threads(config.threads)
     retain_freed_memory()
-    # The lock comes first: a second trainer is refused before it touches the run's status.
-    with RunDir(run_dir).lock(), Store.open(run_dir) as store:
+    # The lock comes first: a second trainer is refused before it touches the run's status. A
+    # launcher that starts this in a child (`rune serve`) took it before it started anything.
+    with lock or RunDir(run_dir).lock(), Store.open(run_dir) as store:
         run_id, config = _open_run(config, store)
         trainer = _start(config, store, run_id, labeller_factory)
         try:

@@ -11,6 +11,7 @@ import dataclasses
 import itertools
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -36,6 +37,7 @@ from app.trainer_process import SpawnedTrainer, config_from_stored, describe_exi
 from rune import metrics
 from rune.config import TeacherConfig, TrainConfig
 from rune.envs import MetaWorldEnv
+from rune.rundir import RunLock, RunLockedError
 from rune.schedule import Schedule
 from rune.store import LabelledQuery, Metric, NewQuery, Store, StoreError
 from rune.types import Label, Query, Segment
@@ -111,10 +113,12 @@ class FakeLauncher:
 
     def __init__(self) -> None:
         self.configs: list[TrainConfig] = []
+        self.locks: list[RunLock | None] = []
         self.trainers: list[FakeTrainer] = []
 
-    def __call__(self, config: TrainConfig) -> FakeTrainer:
+    def __call__(self, config: TrainConfig, lock: RunLock | None = None) -> FakeTrainer:
         self.configs.append(config)
+        self.locks.append(lock)
         self.trainers.append(FakeTrainer())
         return self.trainers[-1]
 
@@ -438,12 +442,18 @@ def test_clip_worker_keeps_the_next_pairs_rendered_ahead(tmp_path: Path, segment
 # The trainer process and its watch.
 
 
-def _exit_with_three(config: TrainConfig) -> None:
+def _exit_with_three(config: TrainConfig, lock: RunLock | None) -> None:
     raise SystemExit(3)
 
 
-def _sleep(config: TrainConfig) -> None:
+def _sleep(config: TrainConfig, lock: RunLock | None) -> None:
     time.sleep(60)
+
+
+def _hold_for_a_second(config: TrainConfig, lock: RunLock | None) -> None:
+    assert lock is not None and lock.held
+    with lock:  # handed over held: not taken again
+        time.sleep(1.0)
 
 
 def test_a_spawned_trainer_reports_how_it_ended(tmp_path: Path) -> None:
@@ -453,6 +463,19 @@ def test_a_spawned_trainer_reports_how_it_ended(tmp_path: Path) -> None:
     sleeper = SpawnedTrainer(TrainConfig(run_dir=tmp_path), target=_sleep)
     sleeper.stop()
     assert sleeper.exitcode == -15 and describe_exit(-15) == "was killed by SIGTERM"
+
+
+def test_a_spawned_trainer_is_handed_the_run_lock_held(tmp_path: Path) -> None:
+    lock = RunLock(tmp_path)
+    lock.acquire()
+    trainer = SpawnedTrainer(TrainConfig(run_dir=tmp_path), lock, target=_hold_for_a_second)
+    lock.release()  # the child still holds it, through the same open file
+    with pytest.raises(RunLockedError, match=f"process {os.getpid()}:"):  # the launcher, not the child
+        RunLock(tmp_path).acquire()
+    trainer.process.join(60)
+    assert trainer.exitcode == 0
+    with RunLock(tmp_path):  # both let go: free
+        pass
 
 
 @pytest.fixture
@@ -521,6 +544,19 @@ def test_a_new_run_that_cannot_start_says_why(oracle_app: tuple[App, FakeLaunche
     (tmp_path / "taken").write_text("a file where the run directory should go")
     config = dataclasses.replace(app.active.config, run_dir=tmp_path / "taken" / "run")
     old = app.active
-    app.start_new_run(config)
-    wait_until(lambda: "Could not start" in app.trainer_status().text)
-    assert app.active is old and "cannot create" in app.trainer_status().text
+    with pytest.raises(FormError, match="cannot make --run-dir"):  # before the current run is stopped
+        app.start_new_run(config)
+    assert app.active is old and app.trainer_status().alive
+
+
+def test_a_new_run_trained_elsewhere_is_refused_before_the_current_one_stops(
+    oracle_app: tuple[App, FakeLauncher], tmp_path: Path
+) -> None:
+    app, launcher = oracle_app
+    assert launcher.locks[0] is not None and launcher.locks[0].held  # the app's, handed to its trainer
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    refused = pytest.raises(FormError, match=f"being trained by process {os.getpid()}")
+    with RunLock(elsewhere), refused:  # held through another open file: as another process would
+        app.start_new_run(dataclasses.replace(app.active.config, run_dir=elsewhere))
+    assert not launcher.trainers[0].stopped and len(launcher.configs) == 1

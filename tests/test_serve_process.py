@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from rune.rundir import RunLock, RunLockedError
+from rune.store import Store
 
 SERVE = [
     "--port", "0", "--teacher", "oracle", "--task", "reach-v3", "--steps", "100000", "--seed-steps", "200",
@@ -53,26 +54,35 @@ def _free(run_dir: Path) -> bool:
         return False
 
 
+def _trainer_of(server: int) -> int | None:
+    """The live trainer child of `server` (multiprocessing's resource tracker is a child too)."""
+    for child in _children(server):
+        try:
+            command = Path(f"/proc/{child}/cmdline").read_bytes()
+        except FileNotFoundError:
+            continue
+        if b"spawn_main" in command and _alive(child):
+            return child
+    return None
+
+
 def _serve_until_training(run_dir: Path) -> tuple[subprocess.Popen[str], int]:
-    """Start `rune serve` in its own session; return it and its trainer child once that holds the lock."""
+    """Start `rune serve` in its own session; return it and its trainer child once that trains."""
     server = subprocess.Popen(
         [sys.executable, "-m", "app", "serve", *SERVE, "--run-dir", str(run_dir)],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )  # fmt: skip
 
-    def locked() -> bool:
-        if not (run_dir / "trainer.lock").exists():
-            return False
-        try:
-            RunLock(run_dir).acquire()
-        except RunLockedError:
-            return True
-        return False
+    def training() -> bool:  # a new run's trainer writes its first checkpoint as it starts
+        return (run_dir / "checkpoint.pt").exists() and _trainer_of(server.pid) is not None
 
-    assert _wait_for(locked, 180), server.stderr.read() if server.poll() is not None and server.stderr else ""
-    children = [c for c in _children(server.pid) if _alive(c)]
-    trainer = int((run_dir / "trainer.lock").read_text())
-    assert trainer in children
+    assert _wait_for(training, 180), (
+        server.stderr.read() if server.poll() is not None and server.stderr else ""
+    )
+    assert not _free(run_dir)
+    assert int((run_dir / "trainer.lock").read_text()) == server.pid  # the process a person should stop
+    trainer = _trainer_of(server.pid)
+    assert trainer is not None
     return server, trainer
 
 
@@ -95,3 +105,40 @@ def test_the_trainer_child_ends_with_its_server(tmp_path: Path, how: signal.Sign
         for pid in (server.pid, trainer):
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+def _launch(command: str, run_dir: Path) -> subprocess.Popen[str]:
+    assert SERVE[:2] == ["--port", "0"]
+    options = SERVE if command == "serve" else SERVE[2:]
+    return subprocess.Popen(
+        [sys.executable, "-m", "app", command, *options, "--run-dir", str(run_dir)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("other", ["serve", "train"])
+def test_of_two_launches_at_once_exactly_one_runs(tmp_path: Path, other: str) -> None:
+    run_dir = tmp_path / "run"
+    launches = [_launch("serve", run_dir), _launch(other, run_dir)]
+    try:
+        assert _wait_for(lambda: any(p.poll() is not None for p in launches), 120), "both are running"
+        [loser] = [p for p in launches if p.poll() is not None]
+        [winner] = [p for p in launches if p is not loser]
+        _, refusal = loser.communicate(timeout=10)
+        assert loser.returncode == 2 and refusal.strip().count("\n") == 0, refusal
+        assert f"{run_dir} is being trained by process {winner.pid}:" in refusal  # the one to stop
+        assert _wait_for(lambda: (run_dir / "checkpoint.pt").exists(), 120)  # the winner trains
+        time.sleep(2)  # where the loser's watch would have marked the run failed
+        assert winner.poll() is None
+        with Store.open(run_dir, create=False) as store:
+            run = store.get_run(run_dir.name)
+            assert run is not None and run.status == "running" and not run.last_error
+        os.killpg(winner.pid, signal.SIGTERM)
+        _, errors = winner.communicate(timeout=60)
+        assert "Traceback" not in errors, errors
+    finally:
+        for launch in launches:
+            if launch.poll() is None:
+                os.killpg(launch.pid, signal.SIGKILL)
+                launch.wait()
