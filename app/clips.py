@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import contextlib
 import dataclasses
+import errno
 import html
 import logging
 import threading
@@ -18,6 +19,7 @@ from collections.abc import Callable
 
 from app.messages import ProblemLog
 from app.runs import ActiveRun
+from rune.config import one_line
 from rune.render import (
     MIME_TYPES,
     ClipCache,
@@ -34,6 +36,9 @@ log = logging.getLogger(__name__)
 
 POLL_SECONDS = 0.1
 """How often the worker looks for new queries when nobody wakes it."""
+
+RETRY_SECONDS = 2.0
+"""How often the worker tries again to save a clip the disk refused (full, or gone)."""
 
 CLIP_DIR = "clips"
 """The clip cache's folder inside a run directory."""
@@ -142,6 +147,12 @@ class ClipWorker:
     over the task's render threads while ffmpeg encodes the finished frames; it stores the clip and
     then runs `on_ready(query_id)`. With no pair to render, it renders the run's latest evaluation
     episode (`eval_clip`), so people see what the policy does now.
+
+    The thread never dies silently. A clip the disk will not take (full, or the folder gone) is
+    kept and saved again every `RETRY_SECONDS` until it goes in, and meanwhile `stalled` says why
+    (the tabs show it, the terminal gets it once); a pair whose segments cannot be rendered is that
+    pair's `failure`. Anything else (a bug, a renderer that broke) would fail every later pair too:
+    the thread logs it in one line and calls `on_fatal`, and the app stops.
     """
 
     def __init__(
@@ -153,9 +164,11 @@ class ClipWorker:
         fps: int = 20,
         threads: int = RENDER_THREADS,
         problems: ProblemLog | None = None,
+        on_fatal: Callable[[str], None] = lambda reason: None,
     ) -> None:
         """Render `width` x `height` per segment, keeping `prerender` pending pairs ready; store
-        faults go to `problems` (printed once), as it meets them ten times a second."""
+        and disk faults go to `problems` (printed once), as it meets them ten times a second;
+        `on_fatal(reason)` when the thread cannot go on."""
         self.width, self.height, self.prerender, self.fps, self.threads = (
             width,
             height,
@@ -163,10 +176,14 @@ class ClipWorker:
             fps,
             threads,
         )
-        self.on_ready = on_ready
+        self.on_ready, self.on_fatal = on_ready, on_fatal
         self._problems = ProblemLog(log) if problems is None else problems
         self.broken: str | None = None
-        """Why no clip can be rendered at all (no GL here), or None."""
+        """Why no clip can be rendered at all (no GL here, or the thread stopped), or None."""
+        self.stalled: str | None = None
+        """Why clips are not being saved just now (a full disk); they go on by themselves once it
+        is fixed. None while they are."""
+        self._unsaved: tuple[ClipTarget, int, bytes] | None = None
         self._target: ClipTarget | None = None
         self._feed: OpenQueries | None = None
         self._failed: dict[int, str] = {}
@@ -220,15 +237,63 @@ class ClipWorker:
         with contextlib.ExitStack() as stack:
             renderers: dict[str, SegmentRenderer | None] = {}
             while not self._stopping.is_set():
-                target = self._target
-                if target is not None and target.task not in renderers:
-                    # Opened as soon as a run is followed: the first pair of a session then costs
-                    # only its own frames, not the renderers' start-up too.
-                    renderers[target.task] = self._open(stack, target.task)
-                renderer = None if target is None else renderers[target.task]
-                if target is None or renderer is None or not self._work(target, renderer):
-                    self._wake.wait(POLL_SECONDS)
+                try:
+                    busy = self._step(stack, renderers)
+                except Exception as error:  # it would fail every later pair too
+                    self._give_up(error)
+                    return
+                if not busy:
+                    self._wake.wait(RETRY_SECONDS if self._unsaved is not None else POLL_SECONDS)
                     self._wake.clear()
+
+    def _step(self, stack: contextlib.ExitStack, renderers: dict[str, SegmentRenderer | None]) -> bool:
+        """Save the clip the disk refused, else render what is wanted next; whether that got done."""
+        target = self._target
+        if self._unsaved is not None:
+            if self._unsaved[0] is target:
+                return self._save(*self._unsaved)
+            self._unsaved = None  # a run nobody follows any more
+        if target is not None and target.task not in renderers:
+            # Opened as soon as a run is followed: the first pair of a session then costs
+            # only its own frames, not the renderers' start-up too.
+            renderers[target.task] = self._open(stack, target.task)
+        renderer = None if target is None else renderers[target.task]
+        return target is not None and renderer is not None and self._work(target, renderer)
+
+    def _save(self, target: ClipTarget, query_id: int, clip: bytes) -> bool:
+        """Put the clip in the cache; if the disk refuses, keep it and say why (once). Whether it went in."""
+        try:
+            target.cache.put(query_id, clip)
+        except OSError as error:
+            self._unsaved = (target, query_id, clip)
+            then = (
+                "once there is room" if error.errno in (errno.ENOSPC, errno.EDQUOT) else "once that is fixed"
+            )
+            self.stalled = (
+                f"clips cannot be saved in {target.cache.directory} ({error.strerror or error}): they go on "
+                f"by themselves {then}"
+            )
+            self._problems.report(self.stalled)
+            return False
+        self._unsaved = None
+        if self.stalled is not None:
+            self.stalled = None
+            self._problems.clear()  # so the next fault is said again
+            log.info("clips are saved again")
+        self._ready(query_id)
+        return True
+
+    def _ready(self, query_id: int) -> None:
+        try:
+            self.on_ready(query_id)
+        except Exception as error:  # one tab's trouble must not stop every tab's clips
+            self._problems.report(f"a tab could not take clip {query_id}: {error!r}", error)
+
+    def _give_up(self, error: Exception) -> None:
+        """Say in one line why no clip will be rendered any more (its traceback only when debugging)."""
+        self.broken = f"the clip renderer stopped: {one_line(error)}"
+        log.error("%s", self.broken, exc_info=error if log.isEnabledFor(logging.DEBUG) else None)
+        self.on_fatal(self.broken)
 
     def _open(self, stack: contextlib.ExitStack, task: str) -> SegmentRenderer | None:
         """The task's renderer with all its threads up, or None (no GL here: every pair says why)."""
@@ -303,9 +368,9 @@ class ClipWorker:
         except Exception as error:  # one bad segment must not stop the clips of every other query
             log.exception("cannot render query %d", query.id)
             self._failed[query.id] = f"{type(error).__name__}: {error}"
+            self._ready(query.id)
         else:
-            target.cache.put(query.id, clip)
-        self.on_ready(query.id)
+            self._save(target, query.id, clip)
 
 
 SPEEDS = {"0.5x": 0.5, "1x": 1.0, "2x": 2.0}

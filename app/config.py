@@ -55,3 +55,5 @@ class ServeConfig:
     """Height of the clip, in pixels."""
     open_browser: bool = False
     """Open the app in the default browser once it is listening."""
+    debug: bool = False
+    """Print the tracebacks behind the trainer's and the clip renderer's one-line errors."""

@@ -135,6 +135,7 @@ class App:
             self._clip_ready,
             threads=config.render_threads,
             problems=self.problems,
+            on_fatal=self.fail,
         )
         self.server: viser.ViserServer | None = None
         self.snapshot = RunSnapshot(config.train.resolved_run_dir().name, exists=False)
@@ -151,6 +152,8 @@ class App:
         self._exit_seen = False
         self._busy: str | None = None
         self._problem: str | None = None
+        self.failure: str | None = None
+        """Why the app stopped by itself (a part of it cannot go on), or None."""
 
     # Life cycle.
 
@@ -189,9 +192,15 @@ class App:
         return base_url(self.server.get_host(), self.server.get_port())
 
     def wait(self) -> None:
-        """Block until `stop` (or Ctrl-C, as KeyboardInterrupt)."""
+        """Block until `stop` or `fail` (or Ctrl-C, as KeyboardInterrupt)."""
         while not self._stopping.wait(1.0):
             pass
+
+    def fail(self, reason: str) -> None:
+        """Stop the app because a part of it cannot go on (said in one line where it happened):
+        `wait` returns and `failure` says why."""
+        self.failure = reason
+        self._stopping.set()
 
     def stop(self) -> None:
         """Return every tab's lease, stop the threads, the trainer and the server, close the stores."""
@@ -552,7 +561,7 @@ def serve_main(config: ServeConfig) -> int:
     # MuJoCo fixes its GL backend at its first import, and checking the task imports MetaWorld.
     select_backend()
     logging.basicConfig(level=logging.WARNING, format="rune serve: %(message)s")
-    logging.getLogger("app").setLevel(logging.INFO)
+    logging.getLogger("app").setLevel(logging.DEBUG if config.debug else logging.INFO)
     try:
         config, lock = _claim_and_prepare(config)
     except (FormError, StoreError, RunLockedError) as error:
@@ -568,6 +577,9 @@ def serve_main(config: ServeConfig) -> int:
         if config.open_browser:
             webbrowser.open(app.operator_url)
         app.wait()
+        if app.failure is not None:
+            print("rune serve: stopping; continue this run with --resume once that is fixed", file=sys.stderr)
+            return 1
     except KeyboardInterrupt:
         print("rune serve: stopping; continue this run with --resume", file=sys.stderr)
     except (StoreError, OSError) as error:

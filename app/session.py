@@ -60,6 +60,10 @@ class ClipSource(Protocol):
     def broken(self) -> str | None:
         """Why no clip can be rendered at all, or None."""
 
+    @property
+    def stalled(self) -> str | None:
+        """Why clips are not being saved just now (they go on by themselves), or None."""
+
     def clip(self, query_id: int) -> bytes | None:
         """The query's rendered clip, or None while it is not rendered (yet)."""
 
@@ -384,7 +388,7 @@ class LabellingSession:
         if clip is None and failure is not None:  # this pair only: it can be skipped
             notice = f"This pair cannot be shown ({failure}). Answer “Can't tell”."
         elif clip is None:
-            notice = clips.broken or "Rendering this pair…"
+            notice = clips.broken or clips.stalled or "Rendering this pair…"
         if (clip is not None or failure is not None) and self._shown_at is None:
             self._shown_at = self._clock()
         self._screen = Screen(query, clip, notice, answerable=self._shown_at is not None, away=False)

@@ -49,6 +49,7 @@ class Clips:
     def __init__(self, ready: bool = True) -> None:
         self.ready = ready
         self.broken: str | None = None
+        self.stalled: str | None = None
         self.failed: dict[int, str] = {}
         self.wakes = 0
 

@@ -1,0 +1,100 @@
+"""The app's threads under faults: a full disk under the clip renderer, a renderer that cannot go on.
+
+A full disk is an injected `OSError(ENOSPC)` on writing a clip, as a tmpfs cannot be mounted
+everywhere the tests run.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import threading
+from pathlib import Path
+
+import pytest
+from test_app import FakeLauncher, make_run, rollout_segments, wait_until
+from test_session import LEASE, Clips, Clock, open_run, shown, waiting
+
+import app.clips
+from app.clips import ClipWorker
+from app.config import ServeConfig
+from app.messages import ProblemLog
+from app.runs import ActiveRun
+from app.server import App
+from app.session import LabellingSession
+from rune.render import ClipCache
+from rune.store import Store
+from rune.types import Segment
+
+
+@pytest.fixture(scope="module")
+def segments() -> list[Segment]:
+    return rollout_segments()
+
+
+def _failing_writes(monkeypatch: pytest.MonkeyPatch, error: Exception, times: int) -> list[int]:
+    """Make the next `times` clip writes raise `error`; the list counts the refused writes."""
+    put, refused = ClipCache.put, []
+
+    def flaky(self: ClipCache, query_id: int, clip: bytes) -> Path:
+        if len(refused) < times:
+            refused.append(query_id)
+            raise error
+        return put(self, query_id, clip)
+
+    monkeypatch.setattr(ClipCache, "put", flaky)
+    return refused
+
+
+def test_a_full_disk_stalls_the_clips_once_and_they_resume_when_there_is_room(
+    tmp_path: Path, segments: list[Segment], monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setattr(app.clips, "RETRY_SECONDS", 0.05)
+    refused = _failing_writes(monkeypatch, OSError(errno.ENOSPC, "No space left on device"), times=20)
+    config = make_run(tmp_path / "run", segments, queries=2)
+    ready: list[int] = []
+    with Store.open(tmp_path / "run") as store:
+        problems = ProblemLog(logging.getLogger("test-clips"))
+        worker = ClipWorker(64, 64, prerender=1, on_ready=ready.append, problems=problems)
+        worker.follow(ActiveRun(config, store))
+        worker.start()
+        try:
+            wait_until(lambda: len(refused) >= 3, timeout=60)  # it tries again, and again
+            assert worker.stalled is not None and worker.clip(1) is None and ready == []
+            assert "No space left on device" in worker.stalled and "once there is room" in worker.stalled
+            wait_until(lambda: ready == [1], timeout=30)  # the 21st write found room
+            assert worker.clip(1) is not None and worker.stalled is None and len(refused) == 20
+        finally:
+            worker.stop()
+    said = [r for r in caplog.records if "No space left on device" in r.getMessage()]
+    assert len(said) == 1 and said[0].exc_info is None  # once, in one line, however often it retried
+
+
+def test_a_tab_waiting_for_its_clip_says_why_the_clips_stalled(tmp_path: Path) -> None:
+    run = open_run(tmp_path / "run", queries=1)
+    clips = Clips(ready=False)
+    tab = LabellingSession(lambda: run, "tab-1", LEASE, clips, clock=Clock())
+    assert shown(tab.start("ada")).notice == "Rendering this pair…"
+    clips.stalled = "clips cannot be saved in clips (No space left on device): they go on once there is room"
+    assert shown(tab.tick(waiting(run))).notice == clips.stalled
+    clips.stalled = None
+    assert shown(tab.tick(waiting(run))).notice == "Rendering this pair…"
+
+
+def test_a_renderer_that_cannot_go_on_stops_the_app_with_one_line(
+    tmp_path: Path, segments: list[Segment], monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    _failing_writes(monkeypatch, ValueError("not an MP4 or GIF clip"), times=1)
+    config = make_run(tmp_path / "run", segments, queries=2)
+    served = App(ServeConfig(port=0, train=config), launcher=FakeLauncher())
+    served.start()
+    try:
+        waiting = threading.Thread(target=served.wait, daemon=True)
+        waiting.start()
+        waiting.join(60)
+        assert not waiting.is_alive()  # the app stopped by itself
+        assert served.failure == "the clip renderer stopped: ValueError: not an MP4 or GIF clip"
+    finally:
+        served.stop()
+    said = [r for r in caplog.records if "the clip renderer stopped" in r.getMessage()]
+    assert len(said) == 1 and said[0].exc_info is None
