@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import logging
 import secrets
 import signal
@@ -262,7 +263,7 @@ class App:
             return TrainerStatus("**Trainer process:** running.", alive=True, can_resume=False)
         if code == 0:
             return TrainerStatus("**Trainer process:** finished.", alive=False, can_resume=False)
-        error = self.snapshot.last_error or "no error was recorded"
+        error = trainer.error or self.snapshot.last_error or "no error was recorded"
         stopped = f"**The trainer process stopped:** it {describe_exit(code)}."
         text = f"{stopped}  \n{plain(error)}  \nNo label is lost."
         return TrainerStatus(text, alive=False, can_resume=True)
@@ -432,19 +433,26 @@ class App:
                 self.problems.report(f"refresh of a tab failed: {error!r}", error)
 
     def _watch_trainer(self, run: ActiveRun) -> None:
-        """Record the exit of a trainer that died without a word, so the store tells the truth."""
+        """Record how the trainer ended, so the store tells the truth: the line it reported (which a
+        full disk may have kept it from writing itself), or its exit if it died without a word."""
         with self._lock:
             trainer, seen = self._trainer, self._exit_seen
         if trainer is None or seen or (code := trainer.exitcode) is None:
             return
         with self._lock:
             self._exit_seen = True
-        stored = run.store.get_run(run.run_id)
-        if code != 0 and stored is not None and stored.status not in ("failed", "finished"):
-            run.store.set_error(
-                run.run_id, f"the trainer process {describe_exit(code)} without reporting an error"
-            )
-        log.info("the trainer process %s", describe_exit(code))
+        stored, error = run.store.get_run(run.run_id), trainer.error
+        if code != 0 and stored is not None and stored.status != "finished":
+            if error is not None and stored.last_error != error:
+                run.store.set_error(run.run_id, error)
+            elif error is None and stored.status != "failed":
+                run.store.set_error(
+                    run.run_id, f"the trainer process {describe_exit(code)} without reporting an error"
+                )
+        if error is not None:
+            log.warning("the trainer stopped: %s", error)
+        else:
+            log.info("the trainer process %s", describe_exit(code))
 
 
 def prepare(config: ServeConfig) -> ServeConfig:
@@ -569,7 +577,7 @@ def serve_main(config: ServeConfig) -> int:
         return 2
     # SIGTERM (a service manager, `kill`) stops the app as Ctrl-C does: the trainer child with it.
     signal.signal(signal.SIGTERM, _interrupt)
-    app = App(config, lock=lock)
+    app = App(config, functools.partial(SpawnedTrainer, debug=config.debug), lock=lock)
     try:
         app.start()
         for line in startup_lines(app):

@@ -2,12 +2,16 @@
 
 The server process never trains: it starts `rune.train.run_training` in a child process (a fresh
 interpreter, so no UI thread, lock or EGL context is inherited) and watches it. The child records
-its own errors in the store; if it dies without a word (killed, out of memory, a crash in native
-code) the app records the exit for it, so the store always tells the truth about the run.
+its own errors in the store, and also sends each as one line to the app through a pipe before it
+exits with status 1 (its traceback goes to the terminal only with `--debug`): a full disk may keep
+the child from writing the store, and the app records the line for it. If the child dies without
+a word (killed, out of memory, a crash in native code) the app records the exit instead, so the
+store always tells the truth about the run.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import dataclasses
 import multiprocessing
@@ -16,11 +20,13 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Mapping
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, Protocol
 
-from rune.config import TrainConfig
+from rune.config import TrainConfig, one_line
 from rune.rundir import RunDir, RunLock
 
 
@@ -34,6 +40,11 @@ class TrainerHandle(Protocol):
 
     def stop(self, timeout: float = 10.0) -> None:
         """End it now (SIGTERM, then SIGKILL after `timeout`); returns once it is gone."""
+        ...
+
+    @property
+    def error(self) -> str | None:
+        """The one line the trainer reported as it failed, or None (running, finished, or silent)."""
         ...
 
 
@@ -94,6 +105,25 @@ def train_in_child(config: TrainConfig, lock: RunLock | None = None) -> None:
     run_training(dataclasses.replace(config, progress=False), labeller_for, lock=lock)
 
 
+Target = Callable[[TrainConfig, RunLock | None], None]
+"""What the child runs: `train_in_child`, or a test's stand-in."""
+
+
+def report_errors(
+    target: Target, config: TrainConfig, lock: RunLock | None, errors: Connection, debug: bool
+) -> None:
+    """The child's main: `target(config, lock)`; an error leaves it as one line sent through `errors`
+    and exit status 1, and its traceback reaches the terminal only when `debug`."""
+    try:
+        target(config, lock)
+    except Exception as error:
+        with contextlib.suppress(OSError):  # the app then records the exit status instead
+            errors.send(one_line(error))
+        if debug:
+            traceback.print_exc()
+        sys.exit(1)
+
+
 class SpawnedTrainer:
     """A trainer in a `multiprocessing` child started with `spawn`."""
 
@@ -101,15 +131,31 @@ class SpawnedTrainer:
         self,
         config: TrainConfig,
         lock: RunLock | None = None,
-        target: Callable[[TrainConfig, RunLock | None], None] = train_in_child,
+        target: Target = train_in_child,
+        debug: bool = False,
     ) -> None:
         """Start `target(config, lock)` (by default `train_in_child`) in a new process.
 
-        A held `lock` arrives in the child held: the run stays locked until both have let go.
+        A held `lock` arrives in the child held: the run stays locked until both have let go. The
+        child's error comes back as `error`; `debug` also prints its traceback.
         """
         context = multiprocessing.get_context("spawn")
-        self.process = context.Process(target=target, args=(config, lock), name="rune-trainer", daemon=True)
+        self._errors, errors = context.Pipe(duplex=False)
+        self._error: str | None = None
+        self.process = context.Process(
+            target=report_errors, args=(target, config, lock, errors, debug), name="rune-trainer", daemon=True
+        )
         self.process.start()
+        errors.close()  # the child's end: only the child holds it now
+
+    @property
+    def error(self) -> str | None:
+        """The one line the child sent as it failed, or None."""
+        if self._error is None:
+            with contextlib.suppress(EOFError, OSError):  # EOF: the child ended without a word
+                if self._errors.poll():
+                    self._error = self._errors.recv()
+        return self._error
 
     @property
     def exitcode(self) -> int | None:

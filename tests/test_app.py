@@ -100,6 +100,7 @@ class FakeTrainer:
 
     def __init__(self) -> None:
         self.exitcode: int | None = None
+        self.error: str | None = None
         self.stopped = False
 
     def stop(self, timeout: float = 10.0) -> None:

@@ -7,6 +7,7 @@ everywhere the tests run.
 from __future__ import annotations
 
 import errno
+import functools
 import logging
 import threading
 from pathlib import Path
@@ -22,7 +23,10 @@ from app.messages import ProblemLog
 from app.runs import ActiveRun
 from app.server import App
 from app.session import LabellingSession
+from app.trainer_process import SpawnedTrainer
+from rune.config import TrainConfig
 from rune.render import ClipCache
+from rune.rundir import RunLock
 from rune.store import Store
 from rune.types import Segment
 
@@ -98,3 +102,42 @@ def test_a_renderer_that_cannot_go_on_stops_the_app_with_one_line(
         served.stop()
     said = [r for r in caplog.records if "the clip renderer stopped" in r.getMessage()]
     assert len(said) == 1 and said[0].exc_info is None
+
+
+# The trainer child's errors.
+
+
+def _full_disk(config: TrainConfig, lock: RunLock | None) -> None:
+    """A trainer that meets a full disk before it could write a word to the store."""
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def test_a_trainer_error_reaches_the_store_and_the_run_tab_as_one_line(
+    tmp_path: Path, segments: list[Segment], capfd: pytest.CaptureFixture[str]
+) -> None:
+    config = make_run(tmp_path / "run", segments, queries=2)
+    served = App(
+        ServeConfig(port=0, train=config), launcher=functools.partial(SpawnedTrainer, target=_full_disk)
+    )
+    served.start()
+    try:
+        wait_until(lambda: not served.trainer_status().alive, timeout=60)
+        served.tick()
+        run = served.active.store.get_run(served.active.run_id)
+        assert run is not None and run.last_error == "OSError: [Errno 28] No space left on device"
+        status = served.trainer_status()
+        assert "No space left on device" in status.text and "without reporting" not in status.text
+        assert status.can_resume
+    finally:
+        served.stop()
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_a_trainer_error_shows_its_traceback_only_with_debug(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    for debug in (False, True):
+        trainer = SpawnedTrainer(TrainConfig(run_dir=tmp_path), target=_full_disk, debug=debug)
+        trainer.process.join(60)
+        assert trainer.exitcode == 1 and trainer.error == "OSError: [Errno 28] No space left on device"
+        assert ("Traceback" in capfd.readouterr().err) == debug

@@ -255,6 +255,7 @@ def test_a_damaged_checkpoint_under_serve_resume_is_one_line_for_the_trainer_to_
     line = one_line(refused.value)
     assert len(line.splitlines()) == 1 and name in line and any(r in line for r in REMEDIES), line
     _status_unless_damaged(run_dir, name)
+    assert _run(run_dir) == ("running", line)  # the run's last error, for the Run tab
 
 
 # Stopping.
