@@ -311,6 +311,7 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(f"--seed-steps must be at least the SAC batch size ({config.sac.sizes.batch_size})")
     if config.algo == "ppo":
         _validate_ppo(config)
+    _validate_sac(config)
     if config.segment_length > config.max_episode_steps:
         raise ConfigError(
             f"--segment-length {config.segment_length} exceeds the episode length {config.max_episode_steps}"
@@ -323,6 +324,19 @@ def validate(config: TrainConfig) -> None:
 
     if config.selector not in SELECTORS:
         raise ConfigError(f"unknown --selector {config.selector!r}: choose one of {', '.join(SELECTORS)}")
+
+
+def _validate_sac(config: TrainConfig) -> None:
+    """The checks of the learner's own options."""
+    sac = config.sac
+    for name, value in {"updates-per-step": sac.updates_per_step, "policy-delay": sac.policy_delay}.items():
+        if value < 1:
+            raise ConfigError(f"--sac.{name} must be at least 1, got {value}")
+    if sac.hidden_dtype != "float32" and sac.critic != "mlp":
+        raise ConfigError(
+            f"--sac.hidden-dtype {sac.hidden_dtype} applies to the mlp critic only, "
+            f"not to --sac.critic {sac.critic}"
+        )
 
 
 def _validate_fewer_labels(config: TrainConfig) -> None:

@@ -88,3 +88,178 @@ class StackedMLP(nn.Module):
             if i < last:
                 x = self._act(x)
         return x
+
+
+Norm = Literal["none", "layer", "batch-renorm"]
+"""Normalisation inside a `StackedMLP`: `layer` is LayerNorm after every hidden layer's linear map,
+before its activation; `batch-renorm` is batch renormalisation before every linear map, the input's
+included (sb3-contrib's CrossQ critic)."""
+
+NORMS: tuple[Norm, ...] = ("none", "layer", "batch-renorm")
+
+
+class StackedLayerNorm(nn.Module):
+    """LayerNorm over the last dimension, with an affine map of its own for each of `n` members."""
+
+    def __init__(self, n: int, dim: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(n, 1, dim))
+        self.bias = nn.Parameter(torch.zeros(n, 1, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """`(n, B, dim)` normalised per row, then scaled and shifted per member."""
+        x = nn.functional.layer_norm(x, x.shape[-1:])
+        return torch.addcmul(self.bias, x, self.weight)
+
+
+class StackedBatchRenorm(nn.Module):
+    """Batch renormalisation (Ioffe 2017) of `n` members at once, statistics per member over the batch.
+
+    Follows sb3-contrib's `BatchRenorm` (CrossQ's layer): in training mode it normalises with the
+    batch's statistics for the first `warmup_steps` calls, then with the running ones corrected
+    towards the batch's (r clipped to [1/3, 3], d to [-5, 5]), and moves the running statistics
+    by `momentum`; in eval mode it uses the running statistics only.
+    """
+
+    running_mean: torch.Tensor
+    running_var: torch.Tensor
+    steps: torch.Tensor
+
+    def __init__(
+        self, n: int, dim: int, momentum: float = 0.01, eps: float = 1e-3, warmup_steps: int = 100_000
+    ) -> None:
+        super().__init__()
+        self.register_buffer("running_mean", torch.zeros(n, 1, dim))
+        self.register_buffer("running_var", torch.ones(n, 1, dim))
+        self.register_buffer("steps", torch.zeros((), dtype=torch.long))
+        self.scale = nn.Parameter(torch.ones(n, 1, dim))
+        self.bias = nn.Parameter(torch.zeros(n, 1, dim))
+        self.momentum, self.eps, self.warmup_steps = momentum, eps, warmup_steps
+        self.r_max, self.d_max = 3.0, 5.0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalise `(n, B, dim)` over B."""
+        running_mean, running_var = self.running_mean, self.running_var
+        if self.training:
+            mean, var = x.mean(1, keepdim=True), x.var(1, keepdim=True)
+            if int(self.steps) > self.warmup_steps:
+                running_std = (running_var + self.eps).sqrt()
+                r = ((var + self.eps).sqrt() / running_std).detach().clamp(1 / self.r_max, self.r_max)
+                d = ((mean - running_mean) / running_std).detach().clamp(-self.d_max, self.d_max)
+                mean, var = mean - d * var.sqrt() / r, var / r.square()
+            with torch.no_grad():
+                running_mean.lerp_(x.mean(1, keepdim=True), self.momentum)
+                running_var.lerp_(x.var(1, keepdim=True), self.momentum)
+                self.steps += 1
+        else:
+            mean, var = running_mean, running_var
+        return torch.addcmul(self.bias, (x - mean) * (var + self.eps).rsqrt(), self.scale)
+
+
+class NormalisedMLP(nn.Module):
+    """`n` stacked MLPs like `StackedMLP`'s, with a `norm` layer in each (see `Norm`), float32."""
+
+    def __init__(
+        self,
+        n: int,
+        in_dim: int,
+        hidden: int,
+        out_dim: int,
+        n_hidden_layers: int,
+        generator: torch.Generator,
+        norm: Norm,
+        init: Init = "orthogonal",
+    ) -> None:
+        super().__init__()
+        if norm not in NORMS:
+            raise ValueError(f"unknown norm {norm!r}: choose one of {', '.join(NORMS)}")
+        self.layers = StackedMLP(n, in_dim, hidden, out_dim, n_hidden_layers, generator, init=init)
+        dims = [in_dim] + [hidden] * n_hidden_layers
+        norms: list[nn.Module]
+        if norm == "layer":
+            norms = [StackedLayerNorm(n, hidden) for _ in range(n_hidden_layers)]
+        elif norm == "batch-renorm":
+            norms = [StackedBatchRenorm(n, dim) for dim in dims]
+        else:
+            norms = []
+        self.norms = nn.ModuleList(norms)
+        self.norm = norm
+        self.n = n
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """`(n, B, in)` or shared `(B, in)` to `(n, B, out)`."""
+        if x.dim() == 2:
+            x = x.expand(self.n, *x.shape)
+        weights, biases = self.layers.weights, self.layers.biases
+        last = len(weights) - 1
+        for i, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
+            if self.norm == "batch-renorm":
+                x = self.norms[i](x)
+            x = torch.baddbmm(bias, x, weight)
+            if i < last:
+                if self.norm == "layer":
+                    x = self.norms[i](x)
+                x = x.relu()
+        return x
+
+
+class StackedSimba(nn.Module):
+    """SimBa's network (Lee et al., ICLR 2025) for `n` members: a linear map into `hidden` units,
+    `blocks` residual blocks `x + W2 relu(W1 LayerNorm(x))` with `4 * hidden` inner units, a final
+    LayerNorm, and a linear map out. Weights start orthogonal (SimBa's reference uses orthogonal
+    for the outer maps and He-normal inside the blocks)."""
+
+    def __init__(
+        self, n: int, in_dim: int, hidden: int, out_dim: int, blocks: int, generator: torch.Generator
+    ) -> None:
+        super().__init__()
+        self.embed = StackedMLP(n, in_dim, hidden, hidden, 0, generator, init="orthogonal")
+        self.blocks = nn.ModuleList(
+            StackedMLP(n, hidden, 4 * hidden, hidden, 1, generator, init="orthogonal") for _ in range(blocks)
+        )
+        self.block_norms = nn.ModuleList(StackedLayerNorm(n, hidden) for _ in range(blocks))
+        self.out_norm = StackedLayerNorm(n, hidden)
+        self.head = StackedMLP(n, hidden, hidden, out_dim, 0, generator, init="orthogonal")
+        self.n = n
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """`(n, B, in)` or shared `(B, in)` to `(n, B, out)`."""
+        x = self.embed(x)
+        for block, norm in zip(self.blocks, self.block_norms, strict=True):
+            x = x + block(norm(x))
+        return self.head(self.out_norm(x))
+
+
+class RunningNorm(nn.Module):
+    """Observations standardised by running statistics of every batch seen so far (SimBa's RSNorm).
+
+    `update` merges a batch's mean and variance into the running ones exactly (Chan et al.'s
+    parallel formula); `forward` applies them, so the same input maps the same way until the next
+    update.
+    """
+
+    mean: torch.Tensor
+    var: torch.Tensor
+    count: torch.Tensor
+
+    def __init__(self, dim: int, eps: float = 1e-8) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self.eps = eps
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        """Fold a batch `(B, dim)` into the statistics."""
+        n, total = x.shape[0], float(self.count)
+        mean, var = x.mean(0), x.var(0, unbiased=False)
+        merged = total + n
+        delta = mean - self.mean
+        self.var.copy_((self.var * total + var * n + delta.square() * total * n / merged) / merged)
+        self.mean.add_(delta * (n / merged))
+        self.count.fill_(merged)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """`x` standardised (unchanged before the first update)."""
+        return (x - self.mean) * (self.var + self.eps).rsqrt()

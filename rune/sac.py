@@ -3,6 +3,17 @@
 Actor and critics start as pytorch_sac's (the SAC of B-Pref and the RUNE paper): orthogonal
 weights of gain 1, zero biases.
 
+The critics come in kinds (`--sac.critic`, `CRITICS`). `crossq` follows sb3-contrib's CrossQ
+(Bhatt et al., ICLR 2024): batch renormalisation before every critic layer with its momentum 0.01,
+eps 1e-3, r/d clipping 3/5 and 100k warm-up calls, no target critics, current and next
+state-actions through the critics as one batch in training mode and the actor's step in eval mode.
+It differs in three ways: the actor stays a plain MLP (sb3-contrib's has batch renormalisation
+too), the temperature's Adam takes the run's `adam_betas` like the others (sb3-contrib's keeps
+torch's), and the sizes are the run's (sb3-contrib's critics are 1024x2, the paper's 2048x2), so
+that a step costs what the paper SAC's does here. `simba` follows SimBa (Lee et al., ICLR 2025)
+for the critics only: residual pre-LayerNorm blocks and a final LayerNorm, on observations
+standardised by running statistics (`obs_norm`); its actor stays the plain one.
+
 The maths is split the way the update is: `update_critic` and `update_actor_and_alpha` each take a
 batch and return a small stats record. The critic's target reward is `r_ext + beta * r_int`, so an
 intrinsic bonus (RUNE's ensemble std, or a baseline's) needs no change here.
@@ -12,14 +23,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal, NamedTuple, TypedDict
+from typing import Any, Literal, NamedTuple, NotRequired, TypedDict
 
 import torch
 from torch import nn
 
 from rune.files import atomic_write
-from rune.nets import StackedMLP
+from rune.nets import NormalisedMLP, RunningNorm, StackedMLP, StackedSimba
 
 LOG_NORMAL_AND_SQUASH = 0.5 * math.log(2 * math.pi) + 2 * math.log(2.0)
 """The constant part, per action dimension, of minus a squashed Gaussian's log-density."""
@@ -33,6 +45,10 @@ SAC_PROFILES: dict[str, tuple[int, int, int]] = {"paper": (256, 3, 512), "cpu": 
 MetaWorld, the default everywhere; `cpu` costs half as much per step on two cores but, in the
 profile study (BENCHMARKS.md: door-close-v3 on the task reward, 3 seeds), learned so much more
 slowly per step that it was slower to success in wall time too. It is there for quick trials."""
+
+
+CriticKind = Literal["mlp", "layernorm", "simba", "crossq"]
+"""The critics' network, and with it how they are trained (`CRITICS`)."""
 
 
 class SACSizes(NamedTuple):
@@ -84,6 +100,20 @@ class SACConfig:
     """Upper bound of the actor's log standard deviation."""
     adam_betas: tuple[float, float] = (0.9, 0.999)
     """Adam's (beta1, beta2) for all three optimisers."""
+    critic: CriticKind = "mlp"
+    """The twin critics: `mlp` (the paper's: plain MLPs with target critics), `layernorm` (LayerNorm
+    after every hidden layer), `simba` (SimBa's residual blocks, `n_hidden_layers` of them, with
+    pre-LayerNorm), or `crossq` (CrossQ's: batch renormalisation before every layer and no target
+    critics; current and next state-actions go through the critics as one batch, so both share its
+    statistics). CrossQ's other settings are options of their own: `--sac.critic-lr 1e-3
+    --sac.actor-lr 1e-3 --sac.adam-betas 0.5 0.999 --sac.policy-delay 3`."""
+    obs_norm: bool = False
+    """Standardise observations for actor and critics by running statistics of the batches trained
+    on (SimBa's RSNorm)."""
+    updates_per_step: int = 1
+    """Gradient steps per environment step (B-Pref's `gradient_update`, the update-to-data ratio)."""
+    policy_delay: int = 1
+    """Critic updates per actor-and-temperature update (pytorch_sac: 1; CrossQ and TD3: 3)."""
     hidden_dtype: Literal["float32", "bfloat16"] = "float32"
     """Precision of the critics' hidden-layer matrix products (most of an update's arithmetic; the
     actor stays float32): `bfloat16` runs them on a CPU's bfloat16 units (AMX, AVX512-BF16)
@@ -93,6 +123,8 @@ class SACConfig:
     def __post_init__(self) -> None:
         if self.profile not in SAC_PROFILES:
             raise ValueError(f"unknown SAC profile {self.profile!r}: choose one of {', '.join(SAC_PROFILES)}")
+        if self.critic not in CRITICS:
+            raise ValueError(f"unknown critic {self.critic!r}: choose one of {', '.join(CRITICS)}")
 
     @property
     def sizes(self) -> SACSizes:
@@ -158,6 +190,38 @@ def sac_mlp(
     return StackedMLP(n, in_dim, hidden, out_dim, layers, generator, init="orthogonal", hidden_dtype=dtype)
 
 
+def _mlp_critic(in_dim: int, config: SACConfig, generator: torch.Generator) -> nn.Module:
+    return sac_mlp(2, in_dim, 1, config, generator, low_precision=True)
+
+
+def _normalised_critic(norm: Literal["layer", "batch-renorm"]) -> CriticBuilder:
+    def build(in_dim: int, config: SACConfig, generator: torch.Generator) -> nn.Module:
+        hidden, layers, _ = config.sizes
+        return NormalisedMLP(2, in_dim, hidden, 1, layers, generator, norm)
+
+    return build
+
+
+def _simba_critic(in_dim: int, config: SACConfig, generator: torch.Generator) -> nn.Module:
+    hidden, blocks, _ = config.sizes
+    return StackedSimba(2, in_dim, hidden, 1, blocks, generator)
+
+
+CriticBuilder = Callable[[int, SACConfig, torch.Generator], nn.Module]
+"""`(input size, config, generator) -> twin critics`: a module mapping `(B, in)` to `(2, B, 1)`."""
+
+CRITICS: dict[str, CriticBuilder] = {
+    "mlp": _mlp_critic,
+    "layernorm": _normalised_critic("layer"),
+    "simba": _simba_critic,
+    "crossq": _normalised_critic("batch-renorm"),
+}
+"""How each `CriticKind` is built."""
+
+WITHOUT_TARGET: frozenset[str] = frozenset({"crossq"})
+"""Critic kinds trained without target critics (their TD target comes from the online critics)."""
+
+
 class Actor(nn.Module):
     """Tanh-squashed diagonal Gaussian policy."""
 
@@ -207,7 +271,7 @@ class SACState(TypedDict):
     critic: dict[str, torch.Tensor]
     """Twin critic weights."""
     critic_target: dict[str, torch.Tensor]
-    """Target critic weights."""
+    """Target critic weights (empty where the critic kind has none)."""
     log_alpha: torch.Tensor
     """Log temperature."""
     actor_opt: dict[str, Any]
@@ -220,6 +284,8 @@ class SACState(TypedDict):
     """Critic steps taken (target updates follow every `target_update_every`)."""
     generator: torch.Tensor
     """State of the sampling generator."""
+    obs_norm: NotRequired[dict[str, torch.Tensor]]
+    """Running observation statistics, with `obs_norm` (checkpoints before it have none)."""
 
 
 class SAC:
@@ -234,10 +300,8 @@ class SAC:
         init = torch.Generator().manual_seed(seed)
         self.generator = torch.Generator(device=device).manual_seed(seed + 1)
         self.actor = Actor(obs_dim, act_dim, config, init).to(device)
-        self.critic = self._new_critic(init)
-        self.critic_target = self._new_critic(init)
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        self.critic_target.requires_grad_(False)
+        self.obs_norm = RunningNorm(obs_dim).to(device) if config.obs_norm else None
+        self.critic, self.critic_target = self._new_critics(init)
         self.log_alpha = torch.tensor(math.log(config.init_temperature), device=device, requires_grad=True)
         self.target_entropy = -float(act_dim)
         self.actor_opt = self._adam(self.actor.parameters(), config.actor_lr)
@@ -245,9 +309,17 @@ class SAC:
         self.alpha_opt = self._adam([self.log_alpha], config.alpha_lr)
         self.critic_updates = 0
 
-    def _new_critic(self, generator: torch.Generator) -> StackedMLP:
-        net = sac_mlp(2, self.obs_dim + self.act_dim, 1, self.config, generator, low_precision=True)
-        return net.to(self.device)
+    def _new_critics(self, generator: torch.Generator) -> tuple[nn.Module, nn.Module | None]:
+        """Fresh twin critics in eval mode (`update_critic` trains a batch-statistics layer in
+        training mode only) and their targets, or None where the kind has none."""
+        build = CRITICS[self.config.critic]
+        critic = build(self.obs_dim + self.act_dim, self.config, generator).to(self.device).eval()
+        if self.config.critic in WITHOUT_TARGET:
+            return critic, None
+        target = build(self.obs_dim + self.act_dim, self.config, generator).to(self.device).eval()
+        target.load_state_dict(critic.state_dict())
+        target.requires_grad_(False)
+        return critic, target
 
     def _adam(self, params: object, lr: float) -> torch.optim.Adam:
         # The fused kernel does Adam's arithmetic in one pass per tensor instead of one per operation.
@@ -262,37 +334,53 @@ class SAC:
     def reset_critic(self) -> None:
         """Fresh critics and critic optimiser (PEBBLE does this after pre-training); the actor stays."""
         init = torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=self.generator)))
-        self.critic = self._new_critic(init)
-        self.critic_target = self._new_critic(init)
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        self.critic_target.requires_grad_(False)
+        # Batch renormalisation's running statistics go with the critics: they described the
+        # pre-training reward's state-actions as much as the weights did. Observation statistics stay.
+        self.critic, self.critic_target = self._new_critics(init)
         self.critic_opt = self._adam(self.critic.parameters(), self.config.critic_lr)
+
+    def normalise(self, obs: torch.Tensor) -> torch.Tensor:
+        """Observations as actor and critics see them (standardised with `obs_norm`)."""
+        return obs if self.obs_norm is None else self.obs_norm(obs)
 
     def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
         """Actions for observations (B, obs_dim) or (obs_dim,)."""
         single = obs.dim() == 1
-        actions = self.actor.act(obs.view(-1, self.obs_dim), self.generator, deterministic)
+        actions = self.actor.act(self.normalise(obs.view(-1, self.obs_dim)), self.generator, deterministic)
         return actions[0] if single else actions
 
     def update_critic(self, batch: Batch, beta: float) -> CriticStats:
         """One TD step on both critics towards r_ext + beta * r_int + gamma * soft V(s')."""
+        obs, next_obs = self.normalise(batch.obs), self.normalise(batch.next_obs)
         with torch.no_grad():
-            next_act, next_log_prob = self.actor.sample(batch.next_obs, self.generator)
-            target_q = self.critic_target(torch.cat([batch.next_obs, next_act], -1)).amin(0).squeeze(-1)
-            soft_v = target_q - self.alpha * next_log_prob
+            next_act, next_log_prob = self.actor.sample(next_obs, self.generator)
+        current, following = torch.cat([obs, batch.act], -1), torch.cat([next_obs, next_act], -1)
+        if self.critic_target is None:
+            # CrossQ: one pass over both halves in training mode, so the batch statistics are those
+            # of their mixture; the next half's values are targets only.
+            self.critic.train()
+            q, next_q = self.critic(torch.cat([current, following])).squeeze(-1).split(len(obs), dim=1)
+            self.critic.eval()
+            next_q = next_q.detach()
+        else:
+            with torch.no_grad():
+                next_q = self.critic_target(following).squeeze(-1)
+            q = self.critic(current).squeeze(-1)
+        with torch.no_grad():
+            soft_v = next_q.amin(0) - self.alpha * next_log_prob
             reward = batch.ext_reward + beta * batch.int_reward
             target = reward + self.config.gamma * batch.not_done * soft_v
-        q = self.critic(torch.cat([batch.obs, batch.act], -1)).squeeze(-1)
         loss = (q - target).pow(2).mean(-1).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()
         self.critic_updates += 1
-        if self.critic_updates % self.config.target_update_every == 0:
+        if self.critic_target is not None and self.critic_updates % self.config.target_update_every == 0:
             self._soft_update_target()
         return CriticStats(loss.item(), q.detach().mean().item(), target.mean().item())
 
     def _soft_update_target(self) -> None:
+        assert self.critic_target is not None
         with torch.no_grad():
             online: list[torch.Tensor] = list(self.critic.parameters())
             target: list[torch.Tensor] = list(self.critic_target.parameters())
@@ -300,10 +388,11 @@ class SAC:
 
     def update_actor_and_alpha(self, batch: Batch) -> ActorStats:
         """One policy step on min-Q minus entropy, then one temperature step."""
-        action, log_prob = self.actor.sample(batch.obs, self.generator)
+        obs = self.normalise(batch.obs)
+        action, log_prob = self.actor.sample(obs, self.generator)
         # The actor's gradient needs dQ/da only: freezing critic weights skips their gradients.
         self.critic.requires_grad_(False)
-        q = self.critic(torch.cat([batch.obs, action], -1)).amin(0).squeeze(-1)
+        q = self.critic(torch.cat([obs, action], -1)).amin(0).squeeze(-1)
         self.critic.requires_grad_(True)
         alpha = self.alpha.detach()
         actor_loss = (alpha * log_prob - q).mean()
@@ -316,17 +405,23 @@ class SAC:
         self.alpha_opt.step()
         return ActorStats(actor_loss.item(), self.alpha.item(), -log_prob.detach().mean().item())
 
-    def update(self, batch: Batch, beta: float = 0.0) -> tuple[CriticStats, ActorStats]:
-        """One full gradient step: critic, then actor and temperature."""
-        return self.update_critic(batch, beta), self.update_actor_and_alpha(batch)
+    def update(self, batch: Batch, beta: float = 0.0) -> tuple[CriticStats, ActorStats | None]:
+        """One full gradient step: critic, then (every `policy_delay` critic steps) actor and
+        temperature. With `obs_norm` the batch's observations join the statistics first."""
+        if self.obs_norm is not None:
+            self.obs_norm.update(batch.obs)
+        critic = self.update_critic(batch, beta)
+        if self.critic_updates % self.config.policy_delay:
+            return critic, None
+        return critic, self.update_actor_and_alpha(batch)
 
     def state_dict(self) -> SACState:
         """Everything needed to continue training exactly, optimiser state and RNG included."""
-        return SACState(
+        state = SACState(
             config=dataclasses.asdict(self.config),
             actor=self.actor.state_dict(),
             critic=self.critic.state_dict(),
-            critic_target=self.critic_target.state_dict(),
+            critic_target={} if self.critic_target is None else self.critic_target.state_dict(),
             log_alpha=self.log_alpha.detach().clone(),
             actor_opt=self.actor_opt.state_dict(),
             critic_opt=self.critic_opt.state_dict(),
@@ -334,12 +429,18 @@ class SAC:
             critic_updates=self.critic_updates,
             generator=self.generator.get_state(),
         )
+        if self.obs_norm is not None:
+            state["obs_norm"] = self.obs_norm.state_dict()
+        return state
 
     def load_state_dict(self, state: SACState) -> None:
         """Inverse of `state_dict`."""
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
-        self.critic_target.load_state_dict(state["critic_target"])
+        if self.critic_target is not None:
+            self.critic_target.load_state_dict(state["critic_target"])
+        if self.obs_norm is not None:
+            self.obs_norm.load_state_dict(state["obs_norm"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
         self.actor_opt.load_state_dict(state["actor_opt"])

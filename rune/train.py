@@ -531,13 +531,18 @@ class Trainer(RunLoop[SAC]):
             self.set_phase("collecting")
         elif not self.asks_labels:
             self.set_phase("learning")
-            self.task_reward_step()
+            self.gradient_steps(self.task_reward_step)
         elif not self.progress.pretrained:
             self.set_phase("pre-training")
-            self.pretrain_step()
+            self.gradient_steps(self.pretrain_step)
         else:
             self.set_phase("learning")
-            self.policy_step()
+            self.gradient_steps(self.policy_step)
+
+    def gradient_steps(self, step: Callable[[], None]) -> None:
+        """`--sac.updates-per-step` gradient steps of one kind, each on a fresh batch."""
+        for _ in range(self.config.sac.updates_per_step):
+            step()
 
     def pretrain_step(self) -> None:
         """SAC on the normalised k-NN state-entropy reward (PEBBLE's unsupervised phase)."""

@@ -1,0 +1,201 @@
+"""The learner's critic kinds (`--sac.critic`), observation normalisation, update ratio and policy
+delay: their maths on fixed batches, checkpoints, PEBBLE's critic reset, and that each learns."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_learning import _random_policy_return
+
+from rune import metrics
+from rune.config import ConfigError, TrainConfig, validate
+from rune.experiment import read_metrics
+from rune.nets import RunningNorm, StackedBatchRenorm
+from rune.rundir import RunDir
+from rune.sac import CRITICS, SAC, Batch, SACConfig
+from rune.train import run_training
+from teachers import labeller_for
+
+CROSSQ = SACConfig(
+    critic="crossq", hidden=32, n_hidden_layers=2, batch_size=64, critic_lr=1e-3, actor_lr=1e-3,
+    adam_betas=(0.5, 0.999), policy_delay=3,
+)  # fmt: skip
+KINDS = {
+    "mlp": SACConfig(hidden=32, n_hidden_layers=2, batch_size=64),
+    "layernorm": SACConfig(critic="layernorm", hidden=32, n_hidden_layers=2, batch_size=64),
+    "simba": SACConfig(critic="simba", obs_norm=True, hidden=16, n_hidden_layers=2, batch_size=64),
+    "crossq": CROSSQ,
+}
+
+
+def _batch(seed: int, size: int = 64) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        obs=torch.randn(size, 5, generator=g) * 3 + 1,
+        act=torch.rand(size, 2, generator=g) * 2 - 1,
+        next_obs=torch.randn(size, 5, generator=g) * 3 + 1,
+        ext_reward=torch.randn(size, generator=g),
+        int_reward=torch.rand(size, generator=g),
+        not_done=torch.ones(size),
+    )
+
+
+def _agent(config: SACConfig, seed: int = 0) -> SAC:
+    return SAC(5, 2, config, torch.device("cpu"), seed=seed)
+
+
+def _parameters(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def test_every_kind_is_in_the_registry() -> None:
+    assert set(KINDS) == set(CRITICS)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_each_critic_fits_a_fixed_batch_and_maps_batches_to_twin_values(kind: str) -> None:
+    agent, batch = _agent(KINDS[kind]), _batch(0)
+    assert agent.critic(torch.cat([batch.obs, batch.act], -1)).shape == (2, 64, 1)
+    first = agent.update_critic(batch, beta=0.1).critic_loss
+    for _ in range(40):
+        last = agent.update_critic(batch, beta=0.1).critic_loss
+    assert last < first
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_bonus_enters_every_kinds_target_scaled_by_beta(kind: str) -> None:
+    batch = dataclasses.replace(_batch(0), int_reward=torch.full((64,), 2.0))
+    plain = _agent(KINDS[kind]).update_critic(batch, beta=0.0).target_mean
+    bonus = _agent(KINDS[kind]).update_critic(batch, beta=0.5).target_mean
+    assert abs((bonus - plain) - 1.0) < 1e-5
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_each_kind_continues_identically_from_a_checkpoint(kind: str, tmp_path: Path) -> None:
+    agent = _agent(KINDS[kind])
+    for i in range(4):
+        agent.update(_batch(i), beta=0.05)
+    agent.save(tmp_path / "agent.pt")
+    restored = _agent(KINDS[kind], seed=99)
+    restored.load(tmp_path / "agent.pt")
+    for i in (7, 8, 9):
+        assert agent.update(_batch(i), beta=0.05) == restored.update(_batch(i), beta=0.05)
+    probe = _batch(11).obs
+    torch.testing.assert_close(agent.act(probe, deterministic=True), restored.act(probe, deterministic=True))
+
+
+def test_crossq_has_no_target_and_takes_batch_statistics_of_both_halves_of_its_batch() -> None:
+    agent, batch = _agent(CROSSQ), _batch(0)
+    assert agent.critic_target is None
+    agent.update_critic(batch, beta=0.0)
+    first = next(m for m in agent.critic.modules() if isinstance(m, StackedBatchRenorm))
+    with torch.no_grad():
+        next_act, _ = _agent(CROSSQ).actor.sample(batch.next_obs, _agent(CROSSQ).generator)
+    joint = torch.cat([torch.cat([batch.obs, batch.act], -1), torch.cat([batch.next_obs, next_act], -1)])
+    # The input layer's running mean moved 1% of the way to the mean over current and next
+    # state-actions together: the next half was in the batch, under the same statistics.
+    torch.testing.assert_close(first.running_mean[0, 0], 0.01 * joint.mean(0), atol=1e-6, rtol=1e-5)
+    assert int(first.steps) == 1
+    assert not agent.critic.training  # the actor's step reads the running statistics
+
+
+def test_crossq_targets_the_online_critics_values_of_the_next_state_actions() -> None:
+    agent, batch = _agent(CROSSQ), dataclasses.replace(_batch(0), not_done=torch.zeros(64))
+    stats = agent.update_critic(batch, beta=0.0)
+    # At terminal transitions the target is the reward alone.
+    assert stats.target_mean == pytest.approx(float(batch.ext_reward.mean()), abs=1e-6)
+    bootstrapped = _agent(CROSSQ).update_critic(_batch(0), beta=0.0).target_mean
+    assert bootstrapped != pytest.approx(stats.target_mean)
+
+
+def test_the_actor_steps_every_policy_delay_critic_steps() -> None:
+    agent = _agent(CROSSQ)
+    changed = []
+    for i in range(6):
+        before = _parameters(agent.actor)
+        _, actor = agent.update(_batch(i))
+        moved = not all(torch.equal(a, b) for a, b in zip(before, agent.actor.parameters(), strict=True))
+        changed.append(moved)
+        assert (actor is not None) == moved
+    assert changed == [False, False, True, False, False, True]
+
+
+def test_observation_statistics_are_those_of_every_batch_and_the_actor_sees_them() -> None:
+    agent = _agent(KINDS["simba"])
+    batches = [_batch(i) for i in range(3)]
+    for batch in batches:
+        agent.update(batch)
+    seen = torch.cat([b.obs for b in batches]).double().numpy()
+    assert agent.obs_norm is not None
+    np.testing.assert_allclose(agent.obs_norm.mean.numpy(), seen.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(agent.obs_norm.var.numpy(), seen.var(0), rtol=1e-4)
+    obs = batches[0].obs
+    with torch.no_grad():
+        expected = torch.tanh(agent.actor.distribution(agent.obs_norm(obs))[0])
+    torch.testing.assert_close(agent.act(obs, deterministic=True), expected)
+
+
+def test_running_norm_merges_batches_exactly() -> None:
+    norm, rng = RunningNorm(3), np.random.default_rng(0)
+    parts = [rng.normal(2.0, 5.0, (n, 3)).astype(np.float32) for n in (7, 50, 1)]
+    for part in parts:
+        norm.update(torch.from_numpy(part))
+    whole = np.concatenate(parts).astype(np.float64)
+    np.testing.assert_allclose(norm.mean.numpy(), whole.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(norm.var.numpy(), whole.var(0), rtol=1e-4)
+
+
+def test_pebbles_critic_reset_also_resets_batch_statistics_and_keeps_observation_ones() -> None:
+    config = dataclasses.replace(CROSSQ, obs_norm=True)
+    agent = _agent(config)
+    for i in range(3):
+        agent.update(_batch(i))
+    actor, obs_mean = _parameters(agent.actor), agent.obs_norm.mean.clone()  # type: ignore[union-attr]
+    agent.reset_critic()
+    for layer in (m for m in agent.critic.modules() if isinstance(m, StackedBatchRenorm)):
+        assert int(layer.steps) == 0 and torch.equal(layer.running_mean, torch.zeros_like(layer.running_mean))
+    assert all(torch.equal(a, b) for a, b in zip(actor, agent.actor.parameters(), strict=True))
+    assert torch.equal(agent.obs_norm.mean, obs_mean)  # type: ignore[union-attr]
+
+
+def test_bad_learner_options_are_refused_naming_the_flag() -> None:
+    with pytest.raises(ConfigError, match=r"--sac\.updates-per-step"):
+        validate(TrainConfig(sac=SACConfig(updates_per_step=0)))
+    with pytest.raises(ConfigError, match=r"--sac\.hidden-dtype bfloat16 applies to the mlp critic only"):
+        validate(TrainConfig(sac=SACConfig(critic="crossq", hidden_dtype="bfloat16")))
+    with pytest.raises(ValueError, match="unknown critic"):
+        SACConfig(critic="transformer")  # type: ignore[arg-type]
+
+
+LEARNS = TrainConfig(
+    task="reach-v3", goals="mt1", method="task-reward", steps=3000, seed_steps=500, max_episode_steps=50,
+    eval_every=3000, eval_episodes=10, checkpoint_every=100_000, epic_samples=0, progress=False, threads=1,
+)  # fmt: skip
+
+
+def test_crossq_beats_a_random_policy_on_reach(tmp_path: Path) -> None:
+    # Measured on seeds 0-2 at 3000-4000 steps: 51-187 against a random policy's 67-72 (seed 1,
+    # here: 111). With the TD target taken at the current state-action instead of the next one,
+    # this run ends far below the random policy (measured: 25 against 67).
+    sac = dataclasses.replace(CROSSQ, hidden=64, batch_size=128)
+    config = dataclasses.replace(LEARNS, sac=sac, run_dir=tmp_path / "run", seed=1)
+    run_training(config, labeller_for)
+    learned = read_metrics(RunDir(tmp_path / "run").metrics)[metrics.EVAL_RETURN][config.steps]
+    assert learned > 1.3 * _random_policy_return(config, config.eval_episodes)
+
+
+def test_pebble_and_rune_run_unchanged_with_crossq(tmp_path: Path) -> None:
+    config = TrainConfig(
+        task="reach-v3", goals="mt1", method="rune", feedback=20, steps=700, seed_steps=200, unsup_steps=200,
+        session_interval=200, session_size=10, segment_length=10, max_episode_steps=50, eval_every=700,
+        eval_episodes=1, checkpoint_every=100_000, ensemble_size=2, epic_samples=0, progress=False, threads=1,
+        reset_updates=5, sac=dataclasses.replace(CROSSQ, updates_per_step=2), run_dir=tmp_path / "run",
+    )  # fmt: skip
+    run_training(config, labeller_for)
+    logged = read_metrics(RunDir(tmp_path / "run").metrics)
+    assert max(logged[metrics.EVAL_RETURN]) == 700
+    assert logged[metrics.LABELS][max(logged[metrics.LABELS])] == 20
