@@ -1,0 +1,116 @@
+"""Peers of the learner study: Stable-Baselines3's SAC and sb3-contrib's CrossQ on door-close-v3.
+
+    .venv/bin/python bench/learner_peers.py --algo sb3-sac|sb3-crossq --seeds 0 1 2 \\
+      [--steps 30000] [--task door-close-v3] [--out experiments/learners/screen]
+
+Each runs at its library's defaults (what a user would pick instead of ours) on the project's own
+`MetaWorldEnv` in the paper's protocol (a fresh goal placement every reset, goal hidden, 500-step
+episodes ending in truncation), wrapped as a gymnasium environment, with one torch thread. Every
+2.5k steps it evaluates 10 deterministic episodes on a second environment seeded as `rune train`'s
+evaluation environment is (seed + 10000), and writes `eval/success_rate`, `eval/return` and
+`time/seconds` rows to OUT/ALGO/TASK/s{SEED}/metrics.csv in the format `rune experiment` writes, so
+`bench/sac_profiles.py` summarises both side by side. A run that did not finish starts again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from rune import metrics
+from rune.envs import MetaWorldEnv
+
+EVAL_EVERY = 2500
+EVAL_EPISODES = 10
+
+
+class MetaWorldGym(gym.Env):  # type: ignore[type-arg]
+    """`MetaWorldEnv` as a gymnasium environment: float32 observations, actions in [-1, 1]."""
+
+    def __init__(self, task: str, seed: int) -> None:
+        self.env = MetaWorldEnv(task, seed, 500, "paper")
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.env.obs_dim,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.env.act_dim,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+        return self.env.reset(), {}
+
+    def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict]:
+        step = self.env.step(action)
+        return step.obs, step.reward, step.terminated, step.truncated, {"success": step.success}
+
+
+def evaluate(model: Any, env: MetaWorldEnv) -> tuple[float, float]:
+    """Success rate and mean return of `EVAL_EPISODES` deterministic episodes."""
+    successes, returns = [], []
+    for _ in range(EVAL_EPISODES):
+        obs, total, success, done = env.reset(), 0.0, False, False
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            step = env.step(action)
+            obs, total, success, done = step.obs, total + step.reward, success or step.success, step.truncated
+        successes.append(success)
+        returns.append(total)
+    return float(np.mean(successes)), float(np.mean(returns))
+
+
+def make_model(algo: str, env: gym.Env, seed: int) -> Any:  # type: ignore[type-arg]
+    if algo == "sb3-sac":
+        from stable_baselines3 import SAC
+
+        return SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
+    from sb3_contrib import CrossQ
+
+    return CrossQ("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
+
+
+def run(algo: str, task: str, seed: int, steps: int, out: Path) -> None:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    run_dir = out / algo / task / f"s{seed}"
+    path = run_dir / "metrics.csv"
+    if path.exists() and f"\n{steps},{metrics.EVAL_SUCCESS}," in path.read_text():
+        print(f"{run_dir}: finished")
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text("step,name,value\n")
+    eval_env = MetaWorldEnv(task, seed + 10_000, 500, "paper")
+    model = make_model(algo, MetaWorldGym(task, seed), seed)
+    start = time.perf_counter()
+
+    class Evaluations(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps % EVAL_EVERY == 0:
+                success, mean_return = evaluate(self.model, eval_env)
+                rows = {metrics.EVAL_SUCCESS: success, metrics.EVAL_RETURN: mean_return}
+                rows[metrics.SECONDS] = time.perf_counter() - start
+                with path.open("a", newline="") as f:
+                    csv.writer(f).writerows([self.num_timesteps, k, v] for k, v in rows.items())
+                print(f"{run_dir} {self.num_timesteps}: success {success:.1f}", flush=True)
+            return True
+
+    model.learn(total_timesteps=steps, callback=Evaluations())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algo", choices=("sb3-sac", "sb3-crossq"), required=True)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--steps", type=int, default=30_000)
+    parser.add_argument("--task", default="door-close-v3")
+    parser.add_argument("--out", type=Path, default=Path("experiments/learners/screen"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    for seed in args.seeds:
+        run(args.algo, args.task, seed, args.steps, args.out)
+
+
+if __name__ == "__main__":
+    main()
