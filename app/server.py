@@ -285,7 +285,7 @@ class App:
             raise FormError(
                 "the trainer stopped before its first checkpoint, so nothing can be resumed: start a new run"
             )
-        self._jobs.submit(self._start_trainer, dataclasses.replace(run.config, resume=True))
+        self._job(self._start_trainer, dataclasses.replace(run.config, resume=True))
 
     def start_new_run(self, config: TrainConfig) -> None:
         """Stop the trainer and start `config` in its own run directory (in the job thread).
@@ -298,7 +298,7 @@ class App:
             lock = claim_run(config.resolved_run_dir())
         except RunLockedError as error:
             raise FormError(str(error)) from None
-        self._jobs.submit(self._switch_run, config, lock)
+        self._job(self._switch_run, config, lock)
 
     def _switch_run(self, config: TrainConfig, lock: RunLock) -> None:
         name = config.resolved_run_dir().name
@@ -326,7 +326,19 @@ class App:
 
     def export(self, client: viser.ClientHandle, suffix: str, report: Callable[[str], None]) -> None:
         """Send the run's labelled pairs to `client` as a `suffix` file (in the job thread)."""
-        self._jobs.submit(self._export, self.active, client, suffix, report)
+        self._job(self._export, self.active, client, suffix, report)
+
+    def _job(self, work: Callable[..., object], *args: object) -> None:
+        """Run `work(*args)` in the job thread; an error it did not expect is printed once with its
+        traceback, where the future nobody reads would have swallowed it."""
+
+        def run() -> None:
+            try:
+                work(*args)
+            except Exception as error:
+                self.problems.report(f"{getattr(work, '__name__', 'a job')} failed: {error!r}", error)
+
+        self._jobs.submit(run)
 
     @staticmethod
     def _export(
@@ -334,14 +346,14 @@ class App:
     ) -> None:
         from rune.dataset import DatasetError, export_dataset
 
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / f"{run.run_id}{suffix}"
-            try:
-                count = export_dataset(run.run_dir, path, run.run_id)
-            except (DatasetError, StoreError) as error:
-                report(f"**No download:** {plain(error)}")
-                return
-            client.send_file_download(path.name, path.read_bytes(), save_immediately=True)
+        path = Path(f"{run.run_id}{suffix}")
+        try:
+            with tempfile.TemporaryDirectory() as tmp:
+                count = export_dataset(run.run_dir, Path(tmp) / path, run.run_id)
+                client.send_file_download(path.name, (Path(tmp) / path).read_bytes(), save_immediately=True)
+        except (DatasetError, StoreError, OSError) as error:  # OSError: no room for the file
+            report(f"**No download:** {plain(error)}")
+            return
         report(f"Downloaded {plain(path.name)}: {count} answered pairs.")
 
     # Tabs.

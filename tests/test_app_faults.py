@@ -141,3 +141,52 @@ def test_a_trainer_error_shows_its_traceback_only_with_debug(
         trainer.process.join(60)
         assert trainer.exitcode == 1 and trainer.error == "OSError: [Errno 28] No space left on device"
         assert ("Traceback" in capfd.readouterr().err) == debug
+
+
+# The job thread's errors.
+
+
+def test_a_download_on_a_full_disk_says_so_in_the_tab(
+    tmp_path: Path, segments: list[Segment], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import rune.dataset
+
+    def full(*args: object) -> int:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(rune.dataset, "export_dataset", full)
+    config = make_run(tmp_path / "run", segments, queries=2)
+    served = App(ServeConfig(port=0, train=config), launcher=FakeLauncher())
+    served.start()
+    try:
+        said: list[str] = []
+        served.export(None, ".npz", said.append)  # type: ignore[arg-type]  # never reached: no file
+        wait_until(lambda: said, timeout=10)
+        assert said[0].startswith("**No download:**") and "No space left on device" in said[0]
+    finally:
+        served.stop()
+
+
+class SpawnsOnce(FakeLauncher):
+    """Starts the first trainer; later starts fail, as a fork does with no processes left."""
+
+    def __call__(self, config: TrainConfig, lock: RunLock | None = None):  # type: ignore[no-untyped-def]
+        if self.trainers:
+            raise OSError(errno.EAGAIN, "Resource temporarily unavailable")
+        return super().__call__(config, lock)
+
+
+def test_a_resume_that_cannot_start_a_trainer_is_said_not_lost(
+    tmp_path: Path, segments: list[Segment], caplog: pytest.LogCaptureFixture
+) -> None:
+    config = make_run(tmp_path / "run", segments, queries=2)
+    launcher = SpawnsOnce()
+    served = App(ServeConfig(port=0, train=config), launcher=launcher)
+    served.start()
+    try:
+        launcher.trainers[0].exitcode = 1
+        (served.active.run_dir / "checkpoint.pt").touch()
+        served.resume_training()
+        wait_until(lambda: any("Resource temporarily unavailable" in r.getMessage() for r in caplog.records))
+    finally:
+        served.stop()
