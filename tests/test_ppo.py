@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import tyro
 
 from rune.config import TrainConfig
 from rune.ppo import (
@@ -23,7 +24,7 @@ from rune.ppo import (
     linear_clip_range,
 )
 from rune.store import Store
-from rune.train import train_main
+from rune.train import run_training, train_main
 from teachers import labeller_for
 
 CPU = torch.device("cpu")
@@ -174,11 +175,26 @@ def _train(run_dir: Path, *extra: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_prefppo_run_labels_through_the_store_and_resumes(tmp_path: Path) -> None:
+    class Killed(Exception):
+        pass
+
+    def dies_in_session_2(config: TrainConfig, store: Store, run_id: str):  # type: ignore[no-untyped-def]
+        labeller = labeller_for(config, store, run_id)
+
+        def answer() -> None:
+            if store.count_labels(run_id) >= 10:  # the first two sessions are in
+                raise Killed
+            labeller()  # type: ignore[misc]
+
+        return answer
+
     run_dir = tmp_path / "ppo"
-    first = _train(run_dir, "--steps", "300")
-    assert first.returncode == 0, first.stderr
-    second = _train(run_dir, "--steps", "600", "--resume")
-    assert second.returncode == 0, second.stderr
+    config = tyro.cli(TrainConfig, args=[*TINY_PPO, "--steps", "600", "--run-dir", str(run_dir)])
+    with pytest.raises(Killed):
+        run_training(config, dies_in_session_2)
+    torch.set_num_threads(2)  # conftest's, after the run's --threads 1
+    resumed = _train(run_dir, "--resume")  # the stored configuration: no other option needed
+    assert resumed.returncode == 0, resumed.stderr
     with Store.open(run_dir) as store:
         run = store.runs()[0]
         labelled = store.labelled_queries(run.id)
