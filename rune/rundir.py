@@ -105,7 +105,8 @@ class RunDir:
             config = config_from_record(stored)
         except (TypeError, ValueError) as error:
             raise StoreError(
-                f"the configuration of run {self.run_id!r} in {self.store_file} is damaged ({error}): "
+                f"the configuration of run {self.run_id!r} in {self.store_file} is damaged or from another "
+                f"version ({error}): "
                 "restore the store from a copy, or start the run again in a new --run-dir"
             ) from None
         return dataclasses.replace(config, run_dir=self.path)
