@@ -22,13 +22,22 @@ PLOT_ASPECT = 2.0
 
 
 def _plot(
-    gui: viser.GuiApi, title: str, label: str, color: str, y_range: tuple[float, float] | None
+    gui: viser.GuiApi,
+    title: str,
+    label: str,
+    color: str,
+    y_range: tuple[float, float] | None,
+    more: tuple[tuple[str, str], ...] = (),
 ) -> viser.GuiUplotHandle:
+    """A plot of one series against env steps, and of each (label, colour) in `more` beside it."""
     y_scale: viser.uplot.Scale = {"auto": True} if y_range is None else {"range": y_range}
+    lines = [
+        viser.uplot.Series(label=name, stroke=stroke, width=2) for name, stroke in ((label, color), *more)
+    ]
     # uPlot draws nothing after an update if it was created without points: start with a gap.
     return gui.add_uplot(
-        (np.zeros(1), np.full(1, np.nan)),
-        (viser.uplot.Series(label="env step"), viser.uplot.Series(label=label, stroke=color, width=2)),
+        (np.zeros(1), *[np.full(1, np.nan)] * len(lines)),
+        (viser.uplot.Series(label="env step"), *lines),
         title=title,
         scales={"x": {"time": False}, "y": y_scale},
         aspect=PLOT_ASPECT,
@@ -63,7 +72,11 @@ def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) ->
             you += f"; agrees with the true reward on {rate} of {decided} clear choices"
         lines.append(you)
     if len(snapshot.reward_accuracy):
-        lines.append(f"**Reward model accuracy:** {percent(snapshot.reward_accuracy.last)} on the labels")
+        accuracy = f"**Reward model accuracy:** {percent(snapshot.reward_accuracy.last)} on the labels"
+        if len(snapshot.reward_prequential):
+            unseen = percent(snapshot.reward_prequential.last)
+            accuracy += f" it trained on; {unseen} on the newest ones, before it saw them"
+        lines.append(accuracy)
     if len(snapshot.success):
         lines.append(f"**Success rate:** {percent(snapshot.success.last)} at the last evaluation")
     return "  \n".join(lines)
@@ -82,7 +95,9 @@ class ProgressView:
         self._plots = {
             "success": _plot(gui, "Success rate (evaluation)", "success", "#2f9e44", (0.0, 1.0)),
             "returns": _plot(gui, "Return (evaluation)", "return", "#1971c2", None),
-            "reward_accuracy": _plot(gui, "Reward model accuracy", "accuracy", "#e8590c", (0.0, 1.0)),
+            "reward_accuracy": _plot(
+                gui, "Reward model accuracy", "trained on", "#e8590c", (0.0, 1.0), (("unseen", "#6741d9"),)
+            ),
         }
         self._lengths = dict.fromkeys(self._plots, 0)
 
@@ -104,7 +119,10 @@ class ProgressView:
             curve: Curve = getattr(snapshot, name)
             if len(curve) and len(curve) != self._lengths[name]:
                 self._lengths[name] = len(curve)
-                plot.data = (curve.steps, curve.values)
+                if name == "reward_accuracy":  # with the accuracy on labels not yet trained on
+                    plot.data = (curve.steps, curve.values, snapshot.reward_prequential.at(curve.steps))
+                else:
+                    plot.data = (curve.steps, curve.values)
 
 
 class ControlsView:

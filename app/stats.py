@@ -178,6 +178,11 @@ class Curve:
         """The latest value, or None."""
         return float(self.values[-1]) if len(self.values) else None
 
+    def at(self, steps: np.ndarray) -> np.ndarray:
+        """The values at `steps`, NaN (a gap in a plot) where this curve has none."""
+        values = dict(zip(self.steps.tolist(), self.values.tolist(), strict=True))
+        return np.array([values.get(step, np.nan) for step in steps.tolist()], np.float64)
+
 
 @dataclasses.dataclass(frozen=True)
 class RunSnapshot:
@@ -220,6 +225,8 @@ class RunSnapshot:
     """Evaluation mean true return by env step."""
     reward_accuracy: Curve = dataclasses.field(default_factory=lambda: Curve.of([]))
     """The reward ensemble's training accuracy after each session."""
+    reward_prequential: Curve = dataclasses.field(default_factory=lambda: Curve.of([]))
+    """Its accuracy on each training's new labels, measured before it trained on them."""
     agreement: Mapping[str, Agreement] = dataclasses.field(default_factory=dict)
     """Each annotator's agreement with the oracle."""
 
@@ -289,6 +296,7 @@ class SnapshotReader:
             success=success,
             returns=Curve.of(self.store.metrics(self.run_id, RETURN_METRIC)),
             reward_accuracy=Curve.of(self.store.metrics(self.run_id, REWARD_ACCURACY_METRIC)),
+            reward_prequential=Curve.of(self.store.metrics(self.run_id, metrics.REWARD_PREQUENTIAL_ACCURACY)),
             agreement=self._agreement(labelled),
         )
 

@@ -6,6 +6,7 @@ teacher exercises the same path as people labelling in the browser.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 
@@ -138,13 +139,24 @@ class FeedbackLoop:
             self._segments[segment_id] = self.store.get_segment(segment_id)
         return self._segments[segment_id]
 
-    def train_reward(self) -> RewardTrainStats | None:
-        """Fit the ensemble on all labels so far (None when there are none yet)."""
+    def train_reward(self, trained: int = 0) -> RewardTrainStats | None:
+        """Fit the ensemble on all labels so far (None when there are none yet).
+
+        Args:
+            trained: How many of the run's labels, in the order answered, the current model was
+                trained on (0: it is untrained). It is first scored on the ones after those, which
+                it has never seen: the prequential accuracy.
+        """
         data = self.dataset()
         if data is None:
             return None
+        prequential = None
+        new = data.take(np.arange(trained, len(data))) if 0 < trained < len(data) else None
+        if new is not None:
+            accuracy = self.ensemble.accuracy(new)
+            prequential = None if np.isnan(accuracy) else accuracy
         c = self.config
-        return self.ensemble.train(
+        stats = self.ensemble.train(
             data,
             c.reward_update_epochs(),
             c.reward_batch_size,
@@ -153,6 +165,10 @@ class FeedbackLoop:
             crop=TemporalCrop(c.crop_steps) if c.augment == "crop" else None,
             unlabelled=self.unlabelled(),
         )
+        if prequential is None:
+            return stats
+        assert new is not None
+        return dataclasses.replace(stats, prequential_accuracy=prequential, prequential_labels=len(new))
 
     def relabel(self, buffer: ReplayBuffer, version: int) -> None:
         """Every stored transition gets r_ext = ensemble mean and r_int = ensemble std."""
@@ -180,4 +196,7 @@ def reward_metrics(stats: RewardTrainStats) -> dict[str, float]:
     values.update({metrics.reward_member_accuracy(i): float(a) for i, a in enumerate(stats.accuracy)})
     if stats.pseudo_confident is not None:
         values[metrics.REWARD_PSEUDO_CONFIDENT] = stats.pseudo_confident
+    if stats.prequential_accuracy is not None:
+        values[metrics.REWARD_PREQUENTIAL_ACCURACY] = stats.prequential_accuracy
+        values[metrics.REWARD_PREQUENTIAL_LABELS] = float(stats.prequential_labels)
     return values

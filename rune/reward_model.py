@@ -71,6 +71,12 @@ class TrainingPairs:
     def __len__(self) -> int:
         return len(self.label)
 
+    def take(self, index: np.ndarray) -> TrainingPairs:
+        """The pairs at `index`, in its order."""
+        return TrainingPairs(
+            self.obs0[index], self.act0[index], self.obs1[index], self.act1[index], self.label[index]
+        )
+
     @classmethod
     def from_pairs(
         cls, segments0: Sequence[Segment], segments1: Sequence[Segment], labels: Sequence[float]
@@ -101,6 +107,12 @@ class RewardTrainStats:
     pseudo_confident: float | None = None
     """With pseudo-labels: the share of drawn unlabelled pairs confident enough to count, over the
     last epoch (mean over members); None without."""
+    prequential_accuracy: float | None = None
+    """Accuracy, before this training, of the model then current on the labels that arrived since
+    it was trained (`RewardEnsemble.accuracy`): how well it predicted answers it had not seen.
+    None for the first training, or when no new label was decisive (set by the feedback loop)."""
+    prequential_labels: int = 0
+    """How many new labels `prequential_accuracy` was measured on."""
 
 
 def preference_probability(returns0: torch.Tensor, returns1: torch.Tensor) -> torch.Tensor:
@@ -387,6 +399,15 @@ class RewardEnsemble:
             mean[start:stop] = chunk_mean.cpu().numpy()
             std[start:stop] = chunk_std.cpu().numpy()
         return mean, std
+
+    def accuracy(self, pairs: TrainingPairs) -> float:
+        """Fraction of the decisive pairs (label 0 or 1) whose mean preference over the members falls
+        on the labelled side; NaN when none is decisive."""
+        decisive = pairs.label != 0.5
+        if not decisive.any():
+            return float("nan")
+        mean_pref = self.preference_probs(pairs.obs0, pairs.act0, pairs.obs1, pairs.act1).mean(0)
+        return float(np.mean((mean_pref[decisive] > 0.5) == (pairs.label[decisive] > 0.5)))
 
     @torch.inference_mode()
     def preference_probs(

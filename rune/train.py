@@ -324,7 +324,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
     def retrain(self) -> None:
         """`continuous`: train the ensemble (warm) on every label so far; then relabel the buffer a
         chunk per step."""
-        stats = self.feedback.train_reward()
+        stats = self.feedback.train_reward(self.progress.labels_trained)
         if stats is None:
             return
         self.trained(stats)
@@ -456,7 +456,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.set_phase("waiting for labels")
         self.feedback.wait(session, heartbeat=lambda: self.store.heartbeat(self.run_id))
         self.set_phase("training the reward model")
-        stats = self.feedback.train_reward()
+        stats = self.feedback.train_reward(self.progress.labels_trained)
         self.store.close_session(self.run_id, session)
         self.progress.awaiting = None
         self.labels_remain = self.feedback.budget_left() > 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import itertools
 from pathlib import Path
@@ -9,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rune import metrics
 from rune.config import ConfigError, TeacherConfig, TrainConfig, validate
 from rune.feedback import FeedbackLoop
 from rune.sac import SACConfig
@@ -109,6 +111,8 @@ def test_a_continuous_run_never_waits_keeps_its_queue_and_learns_as_labels_arriv
         phases = [e.message for e in store.events(run_id, "phase")]
         trained_on = [int(p.value) for p in store.metrics(run_id, "reward/labels")]
         trained_at = [p.step for p in store.metrics(run_id, "reward/labels")]
+        prequential = [(p.step, p.value) for p in store.metrics(run_id, metrics.REWARD_PREQUENTIAL_ACCURACY)]
+        measured_on = [int(p.value) for p in store.metrics(run_id, metrics.REWARD_PREQUENTIAL_LABELS)]
         assert store.pending_count(run_id) == 0
     assert len(answered) == TINY.feedback
     assert "waiting for labels" not in phases and phases[-1] == "done"
@@ -118,6 +122,10 @@ def test_a_continuous_run_never_waits_keeps_its_queue_and_learns_as_labels_arriv
     assert trained_on == sorted(set(trained_on)) and trained_on[-1] == TINY.feedback
     assert all(b - a >= TINY.retrain_every or b == TINY.feedback for a, b in itertools.pairwise(trained_on))
     assert max(trained_at) <= schedule.step_for(TINY.feedback - 1) + 100  # type: ignore[operator]
+    # Every training but the first scored the model on the labels new since the one before.
+    assert [step for step, _ in prequential] == trained_at[1:]
+    assert measured_on == [b - a for a, b in itertools.pairwise(trained_on)]
+    assert all(0 <= value <= 1 for _, value in prequential)
     trainer = trainers[0]
     p = trainer.progress
     assert p.pretrained and p.relabel_next is None and p.labels_trained == TINY.feedback
@@ -136,6 +144,16 @@ def test_a_continuous_run_never_waits_keeps_its_queue_and_learns_as_labels_arriv
     decisive = data.label != 0.5
     agreement = ((probs[decisive] > 0.5) == (data.label[decisive] > 0.5)).mean()
     assert agreement >= 0.8, agreement
+    assert trainer.ensemble.accuracy(data) == pytest.approx(agreement)
+    # The prequential accuracy is the model's before it trains on the new labels, on those alone.
+    before, n = copy.deepcopy(trainer.ensemble), len(data)
+    with Store.open(tmp_path) as store:
+        trainer.feedback.store = store
+        stats = trainer.feedback.train_reward(trained=n - 7)
+        assert stats is not None and stats.prequential_labels == 7
+        assert stats.prequential_accuracy == before.accuracy(data.take(np.arange(n - 7, n)))
+        assert trainer.feedback.train_reward(trained=0).prequential_accuracy is None  # type: ignore[union-attr]
+        assert trainer.feedback.train_reward(trained=n).prequential_accuracy is None  # type: ignore[union-attr]
 
 
 def test_a_continuous_run_killed_midway_resumes_without_waiting_or_asking_again(tmp_path: Path) -> None:
