@@ -76,13 +76,18 @@ def _serve_until_training(run_dir: Path) -> tuple[subprocess.Popen[str], int]:
     def training() -> bool:  # a new run's trainer writes its first checkpoint as it starts
         return (run_dir / "checkpoint.pt").exists() and _trainer_of(server.pid) is not None
 
-    assert _wait_for(training, 180), (
-        server.stderr.read() if server.poll() is not None and server.stderr else ""
-    )
-    assert not _free(run_dir)
-    assert int((run_dir / "trainer.lock").read_text()) == server.pid  # the process a person should stop
-    trainer = _trainer_of(server.pid)
-    assert trainer is not None
+    try:
+        assert _wait_for(training, 180), (
+            server.stderr.read() if server.poll() is not None and server.stderr else ""
+        )
+        assert not _free(run_dir)
+        assert int((run_dir / "trainer.lock").read_text()) == server.pid  # the process to stop
+        trainer = _trainer_of(server.pid)
+        assert trainer is not None
+    except BaseException:
+        os.killpg(server.pid, signal.SIGKILL)  # its own session: the trainer child with it
+        server.wait()
+        raise
     return server, trainer
 
 
