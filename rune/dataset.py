@@ -16,6 +16,11 @@ The format follows the file name (the contract is in DESIGN.md):
   `true_reward1`. Carrying the segments makes a JSONL file self-contained: it loads into the same
   `PreferenceDataset` and imports like an NPZ, at several times the NPZ's size (prefer NPZ for
   large datasets). Unknown numbers are null.
+- `.parquet`, for sharing (Hugging Face `datasets`, pandas, polars): the JSONL's records as rows,
+  skips included, one column per field; the segments are fixed-size list columns (`obs0`: H lists
+  of obs_dim float32, `true_reward0`: H float32, null where unknown), and the file's metadata holds
+  the `DatasetMeta` as JSON under the key `rune` (task, segment length, run id, schema version,
+  created at). Written and read through pyarrow.
 
 Neither format holds physics or task states, so an imported run's segments cannot be re-rendered:
 their `physics` has zero columns and their task state is empty (`task_index` -1). They train a
@@ -55,6 +60,10 @@ _NPZ_KEYS = (
     "obs0", "act0", "obs1", "act1", "label", "true_return0", "true_return1", "annotator", "source", "meta",
 )  # fmt: skip
 """The keys DESIGN.md promises; `true_reward0` and `true_reward1` are optional on reading."""
+_PARQUET_META_KEY = b"rune"
+"""The Parquet file-metadata entry that holds the `DatasetMeta` as JSON."""
+_SEGMENT_COLUMNS = ("obs0", "act0", "obs1", "act1", "true_reward0", "true_reward1")
+"""The JSONL fields that hold a segment's arrays (fixed-size list columns in Parquet)."""
 _JSONL_KEYS = (
     "query_id", "session", "segment0_id", "segment1_id", "choice", "label", "annotator", "source",
     "created_at", "run_id", "task", "schema_version", "obs0", "act0", "obs1", "act1",
@@ -163,7 +172,7 @@ class _Pair:
 
 
 def export_dataset(run_dir: Path, out: Path, run_id: str | None = None) -> int:
-    """Write a run's answered queries to `out` (.npz or .jsonl); returns how many records were written.
+    """Write a run's answered queries to `out` (.npz, .jsonl or .parquet); returns how many were written.
 
     Args:
         run_dir: The run directory (or its store file).
@@ -190,10 +199,11 @@ def export_dataset(run_dir: Path, out: Path, run_id: str | None = None) -> int:
 
 
 def _writer(out: Path) -> Callable[[list[_Pair], DatasetMeta, Path], int]:
-    writers = {".npz": _write_npz, ".jsonl": _write_jsonl}
+    writers = {".npz": _write_npz, ".jsonl": _write_jsonl, ".parquet": _write_parquet}
     if out.suffix not in writers:
         raise DatasetError(
-            f"cannot tell the format of {out}: name the output .npz (training) or .jsonl (reading)"
+            f"cannot tell the format of {out}: name the output .npz (training), .jsonl (reading) "
+            "or .parquet (sharing)"
         )
     return writers[out.suffix]
 
@@ -256,7 +266,8 @@ def _finite(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def _jsonl_record(pair: _Pair, meta: DatasetMeta) -> dict[str, Any]:
+def _scalar_fields(pair: _Pair, meta: DatasetMeta) -> dict[str, Any]:
+    """A record's fields other than the segments' arrays, unknown numbers None."""
     query, label, s0, s1 = pair.query, pair.label, pair.segment0, pair.segment1
     return {
         "query_id": query.id,
@@ -277,6 +288,13 @@ def _jsonl_record(pair: _Pair, meta: DatasetMeta) -> dict[str, Any]:
         "run_id": meta.run_id,
         "task": meta.task,
         "schema_version": meta.schema_version,
+    }
+
+
+def _jsonl_record(pair: _Pair, meta: DatasetMeta) -> dict[str, Any]:
+    s0, s1 = pair.segment0, pair.segment1
+    return {
+        **_scalar_fields(pair, meta),
         "obs0": s0.obs.tolist(),
         "act0": s0.act.tolist(),
         "obs1": s1.obs.tolist(),
@@ -292,6 +310,43 @@ def _write_jsonl(pairs: list[_Pair], meta: DatasetMeta, out: Path) -> int:
     return len(lines)
 
 
+def _write_parquet(pairs: list[_Pair], meta: DatasetMeta, out: Path) -> int:
+    import pyarrow.parquet as pq
+
+    table = _parquet_table(pairs, meta)
+    _write_atomically(out, lambda file: pq.write_table(table, file))
+    return len(pairs)
+
+
+def _parquet_table(pairs: list[_Pair], meta: DatasetMeta) -> Any:
+    """The JSONL's records as one column per field, segments as fixed-size lists, `meta` in the metadata."""
+    import pyarrow as pa
+
+    records = [_scalar_fields(pair, meta) for pair in pairs]
+    # Numbers that may be unknown (None) are float64, as JSON's are; ids and counts int64.
+    floats = ("label", "seconds", "score", "mean_pref", "disagreement", "true_return0", "true_return1")
+    arrays = {
+        name: pa.array([r[name] for r in records], type=pa.float64() if name in floats else None)
+        for name in records[0]
+    }
+    for name in _SEGMENT_COLUMNS:  # obs0 is segment0.obs, true_reward1 is segment1.true_reward
+        segments = [(p.segment0, p.segment1)[int(name[-1])] for p in pairs]
+        arrays[name] = _fixed_size_lists(np.stack([getattr(s, name[:-1]) for s in segments]))
+    schema_meta = {_PARQUET_META_KEY: json.dumps(dataclasses.asdict(meta)).encode()}
+    return pa.table(arrays).replace_schema_metadata(schema_meta)
+
+
+def _fixed_size_lists(array: np.ndarray) -> Any:
+    """An (N, H) or (N, H, dim) float32 array as a column of fixed-size lists; NaN becomes null."""
+    import pyarrow as pa
+
+    flat = array.reshape(-1)
+    column = pa.array(flat, mask=np.isnan(flat))
+    for size in reversed(array.shape[1:]):
+        column = pa.FixedSizeListArray.from_arrays(column, size)
+    return column
+
+
 # Loading.
 
 
@@ -304,15 +359,15 @@ def load_dataset(path: Path) -> PreferenceDataset:
     path = _dataset_path(path)
     if path.suffix == ".npz":
         return _read_npz(path)
-    meta, pairs = _read_jsonl(path)
+    meta, pairs = _read_parquet(path) if path.suffix == ".parquet" else _read_jsonl(path)
     return _to_dataset(pairs, meta)
 
 
 def _dataset_path(path: Path) -> Path:
     path = Path(path)
-    if path.suffix not in (".npz", ".jsonl"):
+    if path.suffix not in (".npz", ".jsonl", ".parquet"):
         raise DatasetError(
-            f"cannot tell the format of {path}: rune reads the .npz or .jsonl files of rune export"
+            f"cannot tell the format of {path}: rune reads the .npz, .jsonl or .parquet files of rune export"
         )
     if not path.is_file():
         raise DatasetError(f"no dataset at {path}: check the path")
@@ -423,6 +478,68 @@ def _read_jsonl(path: Path) -> tuple[DatasetMeta, list[_Pair]]:
     assert meta is not None
     _check_shapes(pairs, str(path))
     return dataclasses.replace(meta, created_at=max(pair.label.created_at for pair in pairs)), pairs
+
+
+def _read_parquet(path: Path) -> tuple[DatasetMeta, list[_Pair]]:
+    """A Parquet file's rows as records, checked as a JSONL file's are; the file's meta if it has it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowException) as error:
+        raise _malformed(str(path), error) from None
+    if table.num_rows == 0:
+        raise DatasetError(f"{path} holds no labelled pairs: export a run that has labels")
+    missing = [key for key in _JSONL_KEYS if key not in table.column_names]
+    if missing:
+        raise _malformed(str(path), KeyError(", ".join(missing)))
+    try:
+        names = table.column_names
+        scalars = {name: table.column(name).to_pylist() for name in names if name not in _SEGMENT_COLUMNS}
+        arrays = {
+            name: _segment_arrays(table.column(name), table.num_rows)
+            for name in _SEGMENT_COLUMNS
+            if name in table.column_names
+        }
+    except (ValueError, TypeError, pa.ArrowException) as error:
+        raise _malformed(str(path), error) from None
+    pairs: list[_Pair] = []
+    for row in range(table.num_rows):
+        record = {name: values[row] for name, values in (*scalars.items(), *arrays.items())}
+        try:
+            pairs.append(_jsonl_pair(record))
+        except (KeyError, TypeError, ValueError, OverflowError) as error:
+            raise _malformed(f"{path} row {row}", error) from None
+    _check_shapes(pairs, str(path))
+    return _parquet_meta(table, scalars, pairs, path), pairs
+
+
+def _segment_arrays(column: Any, rows: int) -> np.ndarray:
+    """A column of (nested) lists of numbers as one float32 array, (rows, H) or (rows, H, dim)."""
+    import pyarrow as pa
+
+    column = column.combine_chunks()
+    shape, values = [rows], column
+    while pa.types.is_fixed_size_list(values.type) and values.null_count == 0:
+        shape.append(values.type.list_size)
+        values = values.flatten()
+    if len(shape) == 1 or pa.types.is_nested(values.type):  # not fixed-size lists all the way
+        return np.array(column.to_pylist(), np.float64).astype(np.float32)
+    return np.asarray(values.to_numpy(zero_copy_only=False), np.float32).reshape(shape)
+
+
+def _parquet_meta(table: Any, scalars: dict[str, list[Any]], pairs: list[_Pair], path: Path) -> DatasetMeta:
+    """The file's own `DatasetMeta`, or (a file rewritten without it) the first row's, as for JSONL."""
+    stored = (table.schema.metadata or {}).get(_PARQUET_META_KEY)
+    try:
+        if stored is not None:
+            return _parse_meta(json.loads(stored), path)
+    except (KeyError, TypeError, ValueError) as error:
+        raise _malformed(f"{path}'s metadata", error) from None
+    first = {name: values[0] for name, values in scalars.items()}
+    meta = _parse_meta({**first, "segment_length": pairs[0].segment0.length, "created_at": ""}, path)
+    return dataclasses.replace(meta, created_at=max(pair.label.created_at for pair in pairs))
 
 
 def _sqlite_int(value: Any, name: str) -> int:
@@ -548,6 +665,8 @@ def _read_records(path: Path) -> tuple[DatasetMeta, list[_Pair]]:
     path = _dataset_path(path)
     if path.suffix == ".jsonl":
         return _read_jsonl(path)
+    if path.suffix == ".parquet":
+        return _read_parquet(path)
     dataset = _read_npz(path)
     try:
         pairs = [_npz_pair(dataset, i) for i in range(len(dataset))]
@@ -643,10 +762,12 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
-def _run_command(command: str, action: Callable[[], str]) -> int:
+def run_command(command: str, action: Callable[[], str], errors: tuple[type[Exception], ...] = ()) -> int:
+    """Print `action()`'s line and return 0, or print `rune COMMAND: error: ...` and return 1 for a
+    store, dataset or file error, or one of `errors` (each is one line that names the fix)."""
     try:
         message = action()
-    except (StoreError, DatasetError) as error:
+    except (StoreError, DatasetError, *errors) as error:  # type: ignore[misc]  # mypy reads no starred tuple
         print(f"rune {command}: error: {error}", file=sys.stderr)
         return 1
     except OSError as error:
@@ -658,13 +779,13 @@ def _run_command(command: str, action: Callable[[], str]) -> int:
 
 def export_main(run_dir: Path, out: Path) -> int:
     """`rune export RUN_DIR --out FILE`: 0 on success, else 1 with a one-line error on stderr."""
-    return _run_command(
+    return run_command(
         "export", lambda: f"wrote {_count(export_dataset(run_dir, out), 'labelled pair')} to {out}"
     )
 
 
 def import_main(path: Path, run_dir: Path) -> int:
     """`rune import FILE --run-dir DIR`: 0 on success, else 1 with a one-line error on stderr."""
-    return _run_command(
+    return run_command(
         "import", lambda: f"imported {_count(import_dataset(path, run_dir), 'label')} into {run_dir}"
     )

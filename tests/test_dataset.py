@@ -91,10 +91,11 @@ def test_jsonl_export_has_one_record_per_answered_query(run_dir: Path, tmp_path:
         assert np.array(record["obs0"]).shape == (H, OBS_DIM)
 
 
-def test_both_formats_load_into_the_same_training_arrays(run_dir: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("suffix", [".jsonl", ".parquet"])
+def test_every_format_loads_into_the_same_training_arrays(run_dir: Path, tmp_path: Path, suffix: str) -> None:
     export_dataset(run_dir, tmp_path / "pairs.npz")
-    export_dataset(run_dir, tmp_path / "pairs.jsonl")
-    from_npz, from_jsonl = load_dataset(tmp_path / "pairs.npz"), load_dataset(tmp_path / "pairs.jsonl")
+    export_dataset(run_dir, tmp_path / f"pairs{suffix}")
+    from_npz, from_jsonl = load_dataset(tmp_path / "pairs.npz"), load_dataset(tmp_path / f"pairs{suffix}")
     assert len(from_npz) == len(from_jsonl) == 7
     for name in (
         "obs0",
@@ -124,7 +125,7 @@ def test_minibatches_cover_the_dataset_once(run_dir: Path, tmp_path: Path) -> No
 # Import.
 
 
-@pytest.mark.parametrize("suffix", [".npz", ".jsonl"])
+@pytest.mark.parametrize("suffix", [".npz", ".jsonl", ".parquet"])
 def test_import_then_export_gives_the_same_dataset(run_dir: Path, tmp_path: Path, suffix: str) -> None:
     original = tmp_path / f"original{suffix}"
     export_dataset(run_dir, original)
@@ -286,7 +287,8 @@ def test_export_and_import_report_success_on_stdout(
         ("half.jsonl", b'{"query_id": 1, "session": 0,\n', "line 1 is malformed"),
         ("fields.jsonl", b'{"query_id": 1}\n', "missing"),
         ("empty.jsonl", b"\n", "holds no labelled pairs"),
-        ("labels.csv", b"left,right\n", "rune reads the .npz or .jsonl"),
+        ("labels.csv", b"left,right\n", "rune reads the .npz, .jsonl or .parquet"),
+        ("garbage.parquet", b"PAR1 not really parquet", "is malformed"),
     ],
 )
 def test_import_refuses_malformed_files(
@@ -396,3 +398,102 @@ def test_import_refuses_an_npz_whose_annotators_are_not_text(
     arrays["annotator"] = np.arange(len(arrays["label"]))
     np.savez(tmp_path / "numbers.npz", **arrays)
     _refused(capsys, lambda: import_main(tmp_path / "numbers.npz", tmp_path / "fresh"), "annotator must be")
+
+
+# Parquet: the JSONL's records as a table, for datasets, pandas and polars.
+
+
+def _table_rows(path: Path) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    return pq.read_table(path).to_pylist()
+
+
+def test_parquet_export_holds_the_jsonl_records_with_segments_as_fixed_size_lists(
+    run_dir: Path, tmp_path: Path
+) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    assert export_dataset(run_dir, tmp_path / "pairs.parquet") == 8  # skips are kept, as in JSONL
+    export_dataset(run_dir, tmp_path / "pairs.jsonl")
+    table = pq.read_table(tmp_path / "pairs.parquet")
+    records = _records(tmp_path / "pairs.jsonl")
+    assert table.column_names == list(records[0])
+    assert table.schema.field("obs0").type == pa.list_(pa.list_(pa.float32(), OBS_DIM), H)
+    assert table.schema.field("act1").type == pa.list_(pa.list_(pa.float32(), ACT_DIM), H)
+    assert table.schema.field("true_reward0").type == pa.list_(pa.float32(), H)
+    rows = table.to_pylist()
+    for row, record in zip(rows, records, strict=True):
+        for name, value in record.items():
+            if name.startswith(("obs", "act", "true_reward")):
+                np.testing.assert_allclose(np.array(row[name]), np.array(value, np.float32))
+            else:
+                assert row[name] == value, name
+    meta = json.loads(table.schema.metadata[b"rune"])
+    assert meta["task"] == "door-close-v3" and meta["schema_version"] == DATASET_SCHEMA_VERSION
+    assert meta["segment_length"] == H and meta["run_id"] == RUN
+
+
+def test_parquet_loads_with_hugging_face_datasets(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
+    datasets = pytest.importorskip("datasets")  # the optional `datasets` extra
+    export_dataset(run_dir, tmp_path / "pairs.parquet")
+    loaded = datasets.load_dataset(
+        "parquet", data_files=str(tmp_path / "pairs.parquet"), split="train", cache_dir=str(tmp_path / "hf")
+    )
+    assert len(loaded) == 8 and loaded["choice"] == list(CHOICES)
+    assert np.array(loaded[0]["obs0"]).shape == (H, OBS_DIM)
+    assert loaded[3]["label"] is None  # the skip
+    np.testing.assert_allclose(np.array(loaded[0]["obs0"]), load_dataset(tmp_path / "pairs.parquet").obs0[0])
+
+
+def test_parquet_import_then_export_gives_the_same_records(run_dir: Path, tmp_path: Path) -> None:
+    export_dataset(run_dir, tmp_path / "original.parquet")
+    import_dataset(tmp_path / "original.parquet", tmp_path / "seeded")
+    export_dataset(tmp_path / "seeded", tmp_path / "again.parquet")
+    before, after = _table_rows(tmp_path / "original.parquet"), _table_rows(tmp_path / "again.parquet")
+    ids = ("query_id", "segment0_id", "segment1_id")  # the seeded store numbers its own rows
+    assert [{k: v for k, v in r.items() if k not in ids} for r in before] == [
+        {k: v for k, v in r.items() if k not in ids} for r in after
+    ]
+
+    def sharing(rows: list[dict]) -> list[tuple[int, int]]:
+        """Each row's segments as the order in which they first appear: which rows share one."""
+        first: dict[int, int] = {}
+        return [
+            tuple(first.setdefault(r[k], len(first)) for k in ("segment0_id", "segment1_id")) for r in rows
+        ]
+
+    assert sharing(before) == sharing(after)
+
+
+def test_a_parquet_file_rewritten_without_its_metadata_still_loads(run_dir: Path, tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    export_dataset(run_dir, tmp_path / "pairs.parquet")
+    table = pq.read_table(tmp_path / "pairs.parquet")
+    pq.write_table(table.replace_schema_metadata(None), tmp_path / "bare.parquet")
+    dataset = load_dataset(tmp_path / "bare.parquet")
+    assert len(dataset) == 7 and dataset.meta.task == "door-close-v3" and dataset.meta.segment_length == H
+    assert import_dataset(tmp_path / "bare.parquet", tmp_path / "seeded") == 8
+
+
+def test_import_refuses_a_parquet_file_without_the_record_fields(
+    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import pyarrow.parquet as pq
+
+    export_dataset(run_dir, tmp_path / "pairs.parquet")
+    table = pq.read_table(tmp_path / "pairs.parquet")
+    pq.write_table(table.drop_columns(["choice", "obs1"]), tmp_path / "partial.parquet")
+    _refused(capsys, lambda: import_main(tmp_path / "partial.parquet", tmp_path / "fresh"), "missing")
+    rows = table.to_pylist()
+    rows[1]["label"] = 0.0  # says right, labelled as left
+    pq.write_table(type(table).from_pylist(rows, schema=table.schema), tmp_path / "edited.parquet")
+    _refused(
+        capsys, lambda: import_main(tmp_path / "edited.parquet", tmp_path / "fresh"), "row 1 is malformed"
+    )
+    assert not (tmp_path / "fresh").exists()
