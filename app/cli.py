@@ -21,12 +21,18 @@ from rune.store import StoreError
 
 @dataclasses.dataclass(frozen=True)
 class ExportArgs:
-    """Write a run's labelled pairs as a dataset (.npz or .jsonl, chosen by the file name)."""
+    """Write what a run has taught and learned: its labelled pairs as a dataset (.npz, .jsonl or
+    .parquet, chosen by the file name), its latest reward model, its latest policy."""
 
     run_dir: tyro.conf.Positional[Path]
     """The run directory holding store.sqlite."""
-    out: Path
-    """Output file: a .npz (arrays for training) or a .jsonl (one record per answered query)."""
+    out: Path | None = None
+    """Labels: a .npz (arrays for training), a .jsonl (one record per answered query) or a .parquet
+    (the JSONL's records as a table, for Hugging Face datasets, pandas, polars)."""
+    reward: Path | None = None
+    """The latest reward ensemble, as a .safetensors reward file (`rune.wrappers.LearnedReward`)."""
+    policy: Path | None = None
+    """The latest SAC actor, as a .safetensors policy file (`rune.policy.load_policy`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,7 +40,7 @@ class ImportArgs:
     """Seed a new run directory with the labels of an exported dataset."""
 
     path: tyro.conf.Positional[Path]
-    """A dataset written by `rune export` (.npz or .jsonl)."""
+    """A dataset written by `rune export` (.npz, .jsonl or .parquet)."""
     run_dir: Path
     """The run directory to create or seed."""
 
@@ -55,6 +61,30 @@ class RenderArgs:
     """Frame width of one segment."""
     height: int = 224
     """Frame height."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PlayArgs:
+    """Play evaluation episodes of a run's latest policy (or of a policy file) into a captioned video."""
+
+    run_dir: tyro.conf.Positional[Path | None] = None
+    """The run directory whose latest checkpoint plays."""
+    out: Path = Path("play.mp4")
+    """Output video: .mp4 (H.264) or .gif."""
+    policy: Path | None = None
+    """A policy file (`rune export --policy`) to play instead of a run's checkpoint."""
+    episodes: int = 3
+    """Episodes, one after another."""
+    seed: int | None = None
+    """Seed of the episodes' placements; default: the run's evaluation seed."""
+    sampled: bool = False
+    """Sample actions as training does, instead of the policy's mode as evaluations do."""
+    width: int = 224
+    """Frame width."""
+    height: int = 224
+    """Frame height."""
+    fps: float = 20
+    """Playback frames per second."""
 
 
 def _teacher_error(command: str, config: TrainConfig) -> int | None:
@@ -124,8 +154,18 @@ def _serve(config: ServeConfig) -> int:
 
 def _export(args: ExportArgs) -> int:
     from rune.dataset import export_main
+    from rune.offline import export_reward_main
+    from rune.policy import export_policy_main
 
-    return export_main(args.run_dir, args.out)
+    if args.out is None and args.reward is None and args.policy is None:
+        print("rune export: give --out LABELS, --reward FILE or --policy FILE (or several)", file=sys.stderr)
+        return 2
+    status = 0 if args.out is None else export_main(args.run_dir, args.out)
+    if args.reward is not None:
+        status = status or export_reward_main(args.run_dir, args.reward)
+    if args.policy is not None:
+        status = status or export_policy_main(args.run_dir, args.policy)
+    return status
 
 
 def _import(args: ImportArgs) -> int:
@@ -148,6 +188,13 @@ def _render(args: RenderArgs) -> int:
     )
 
 
+def _play(args: PlayArgs) -> int:
+    from rune.render.play import PlaySettings, play_main
+
+    settings = PlaySettings(args.episodes, args.seed, args.sampled, args.width, args.height, args.fps)
+    return play_main(args.run_dir, args.out, args.policy, settings)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the `rune` console script."""
     commands = {
@@ -157,6 +204,7 @@ def main(argv: list[str] | None = None) -> None:
         "export": ExportArgs,
         "import": ImportArgs,
         "render": RenderArgs,
+        "play": PlayArgs,
         "fit-reward": FitRewardConfig,
     }
     argv = sys.argv[1:] if argv is None else argv
@@ -174,6 +222,7 @@ def main(argv: list[str] | None = None) -> None:
         ExportArgs: _export,
         ImportArgs: _import,
         RenderArgs: _render,
+        PlayArgs: _play,
         FitRewardConfig: _fit_reward,
     }
     sys.exit(handlers[type(args)](args))  # type: ignore[operator]

@@ -203,8 +203,8 @@ def test_fit_reward_to_an_unwritable_path_is_one_line(tmp_path: Path) -> None:
     export_dataset(run_dir, tmp_path / "pairs.npz")
     result = subprocess.run(
         [sys.executable, "-m", "app", "fit-reward", str(tmp_path / "pairs.npz"), "--epochs", "2",
-         "--out", "/proc/rune-reward.pt"],
+         "--out", "/proc/rune-reward.safetensors"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
-    _one_line_error(result, "rune fit-reward: error:", "/proc/rune-reward.pt")
+    _one_line_error(result, "rune fit-reward: error:", "/proc/rune-reward.safetensors")
     assert len(result.stderr.strip().splitlines()) == 1
