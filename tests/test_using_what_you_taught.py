@@ -336,3 +336,56 @@ def test_rune_play_writes_a_clip_and_its_episodes(
     assert _cli("play", "--policy", str(tmp_path / "policy.safetensors"), *args, "--sampled") == 0
     assert _cli("play", str(run_dir), "--policy", str(tmp_path / "policy.safetensors")) == 2
     assert "not both" in capsys.readouterr().err
+
+
+# The README's examples, as written, at this run's scale.
+
+SECTION = "## Using what you taught"
+SCALE = {
+    "total_timesteps=100_000": "total_timesteps=300",
+    "--episodes 3": "--episodes 1 --width 64 --height 64",
+}
+"""What the test changes in the README's examples so that they run in seconds: nothing else."""
+OPTIONAL = ("stable_baselines3", "datasets")
+"""Libraries of the optional extras (`bench`, `datasets`): a block that imports one that is not
+installed is left out."""
+
+
+def _readme_blocks() -> list[tuple[str, str]]:
+    """The section's fenced code blocks, (language, code), in order, scaled down by `SCALE`."""
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    section = readme.split(f"\n{SECTION}\n", 1)[1].split("\n## ", 1)[0]
+    for old in SCALE:
+        assert old in section, f"the README no longer says {old!r}: update SCALE"
+    for old, new in SCALE.items():
+        section = section.replace(old, new)
+    return re.findall(r"```(bash|python)\n(.*?)```", section, flags=re.DOTALL)
+
+
+def _imports(code: str, module: str) -> bool:
+    return re.search(rf"^(from|import) {module}\b", code, flags=re.MULTILINE) is not None
+
+
+def test_the_readme_examples_run(workdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib.util
+    import shlex
+
+    monkeypatch.chdir(workdir)  # where the README's runs/door-close-v3-rune-s0 is
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
+    if importlib.util.find_spec("datasets") is not None:
+        import datasets.config  # its cache, in this test's directory rather than the user's
+
+        monkeypatch.setattr(datasets.config, "HF_DATASETS_CACHE", workdir / "hf")
+    blocks = _readme_blocks()
+    assert [language for language, _ in blocks].count("bash") >= 3 and len(blocks) >= 6
+    for language, code in blocks:
+        if language == "bash":
+            for line in code.splitlines():
+                command = shlex.split(line, comments=True)
+                assert command and command[0] == ".venv/bin/rune", line
+                assert _cli(*command[1:]) == 0, line
+        elif not any(_imports(code, name) and importlib.util.find_spec(name) is None for name in OPTIONAL):
+            exec(compile(code, "README.md", "exec"), {"__name__": "readme"})
+    for name in ("labels.parquet", "reward.safetensors", "fitted.safetensors", "policy.safetensors"):
+        assert (workdir / name).is_file(), name
+    assert clip_format((workdir / "play.mp4").read_bytes()) == "mp4"
