@@ -1,0 +1,128 @@
+"""Stable-Baselines3's SAC learning a task from a reward fitted to a run's labels, beside SB3 on the
+task's own reward (issue 27's benchmark: the learned reward used outside rune).
+
+    .venv/bin/rune export runs/door-close-v3-rune-s0 --out door-close.parquet
+    .venv/bin/python bench/sb3_learned_reward.py --labels door-close.parquet --seeds 0 1 2 \\
+      [--steps 100000] [--task door-close-v3] [--out experiments/sb3-learned-reward]
+
+For each seed, `rune fit-reward`'s defaults (3 members, 10% of the pairs held out) fit a reward to
+the labels with that seed (OUT/rewards/sSEED.safetensors), and two arms train SB3's SAC at its
+defaults for `--steps` on the project's `MetaWorldEnv` in the paper's protocol (the gymnasium
+adapter of bench/learner_peers.py, one torch thread): `learned` through
+`rune.wrappers.LearnedReward` on that reward, `task` on the environment's reward. Every 2.5k steps
+each evaluates 10 deterministic episodes by the task's success and return on a second environment
+seeded as `rune train`'s evaluation environment is (seed + 10000), into
+OUT/ARM/TASK/sSEED/metrics.csv in the format `rune experiment` writes. The summary gives each arm's
+final success rate and return, mean and std over its seeds. A run that did not finish starts again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from learner_peers import EVAL_EVERY, MetaWorldGym, evaluate
+
+from rune import metrics
+from rune.envs import MetaWorldEnv
+from rune.offline import FitRewardConfig, fit_reward_main, read_reward
+from rune.wrappers import LearnedReward
+
+ARMS = ("learned", "task")
+"""`learned`: SB3 on the fitted reward; `task`: SB3 on the environment's own reward."""
+
+
+def fitted_reward(labels: Path, task: str, seed: int, out: Path) -> Path:
+    """The reward fitted to `labels` with `seed`, fitted now unless an earlier call left it."""
+    path = out / "rewards" / f"s{seed}.safetensors"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if fit_reward_main(FitRewardConfig(labels, out=path, seed=seed)) != 0:
+            raise SystemExit(1)
+    fitted = read_reward(path)[1]
+    if fitted.task != task:
+        raise SystemExit(f"{labels} holds labels of {fitted.task}, not {task}: pass --task {fitted.task}")
+    return path
+
+
+def run(arm: str, task: str, seed: int, steps: int, out: Path, reward: Path) -> None:
+    """One arm and seed, evaluated every `EVAL_EVERY` steps into its metrics.csv."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    run_dir = out / arm / task / f"s{seed}"
+    path = run_dir / "metrics.csv"
+    if path.exists() and f"\n{steps},{metrics.EVAL_SUCCESS}," in path.read_text():
+        print(f"{run_dir}: finished")
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text("step,name,value\n")
+    env: Any = MetaWorldGym(task, seed)
+    if arm == "learned":
+        env = LearnedReward(env, reward)
+    eval_env = MetaWorldEnv(task, seed + 10_000, 500, "paper")
+    model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
+    start = time.perf_counter()
+
+    class Evaluations(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps % EVAL_EVERY == 0 or self.num_timesteps == steps:
+                success, mean_return = evaluate(self.model, eval_env)
+                rows = {metrics.EVAL_SUCCESS: success, metrics.EVAL_RETURN: mean_return}
+                rows[metrics.SECONDS] = time.perf_counter() - start
+                with path.open("a", newline="") as f:
+                    csv.writer(f).writerows([self.num_timesteps, k, v] for k, v in rows.items())
+                print(f"{run_dir} {self.num_timesteps}: success {success:.1f}", flush=True)
+            return True
+
+    model.learn(total_timesteps=steps, callback=Evaluations())
+
+
+def final(path: Path, name: str) -> float:
+    """A metric's value at the last step it was logged, NaN if the run never logged it."""
+    if not path.exists():
+        return math.nan
+    rows = [row for row in csv.DictReader(path.open()) if row["name"] == name]
+    return float(rows[-1]["value"]) if rows else math.nan
+
+
+def summary(out: Path, task: str, seeds: list[int]) -> str:
+    """Each arm's final success rate and return, mean and std over seeds."""
+    lines = ["| arm | seeds | final success | final return |", "| --- | --- | --- | --- |"]
+    for arm in ARMS:
+        paths = [out / arm / task / f"s{seed}" / "metrics.csv" for seed in seeds]
+        success = np.array([final(p, metrics.EVAL_SUCCESS) for p in paths])
+        returns = np.array([final(p, metrics.EVAL_RETURN) for p in paths])
+        done = int(np.isfinite(success).sum())
+        lines.append(
+            f"| {arm} | {done} | {np.nanmean(success):.2f} +- {np.nanstd(success):.2f} "
+            f"| {np.nanmean(returns):.0f} +- {np.nanstd(returns):.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--labels", type=Path, required=True, help="a dataset written by rune export")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--task", default="door-close-v3")
+    parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
+    parser.add_argument("--out", type=Path, default=Path("experiments/sb3-learned-reward"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    for seed in args.seeds:
+        reward = fitted_reward(args.labels, args.task, seed, args.out)
+        for arm in args.arms:
+            run(arm, args.task, seed, args.steps, args.out, reward)
+    print(summary(args.out, args.task, args.seeds))
+
+
+if __name__ == "__main__":
+    main()
