@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up the project in .venv: the CPU build of torch first (never a CUDA one), then the project.
 #   scripts/setup.sh          the app and the library
-#   scripts/setup.sh --dev    also tests, lint, type checking, the benchmarks' peers and Ray (whose
+#   scripts/setup.sh --dev    also tests, lint, type checking, the benchmarks' peers, Hugging Face
+#                             datasets (a test reads an exported Parquet file with it) and Ray (whose
 #                             tests run `rune experiment` on a local Ray instance)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,7 +17,7 @@ pip=(.venv/bin/python -m pip install --quiet --disable-pip-version-check)
 # torch first, pinned: an unpinned torch may resolve to a multi-GB CUDA build.
 .venv/bin/python -c 'import torch' 2>/dev/null || "${pip[@]}" torch==2.13.0
 if [ "${1:-}" = "--dev" ]; then
-    "${pip[@]}" -e '.[dev,bench,ray]'
+    "${pip[@]}" -e '.[dev,bench,ray,datasets]'
 else
     "${pip[@]}" -e .
 fi
