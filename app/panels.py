@@ -82,10 +82,43 @@ def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) ->
     return "  \n".join(lines)
 
 
+ENDED = {"finished": "The run has finished", "paused": "The operator has paused the run"}
+"""Run statuses at which the Progress tab says what the labels did, and how it says the run stopped."""
+
+LAST_EVALUATIONS = 3
+"""Evaluations the end-of-run summary averages (the results protocol's)."""
+
+
+def outcome_text(snapshot: RunSnapshot, labelled: int) -> str:
+    """What the labels did, once the run has ended or been paused; "" while it trains."""
+    ended = ENDED.get(snapshot.status)
+    if not snapshot.exists or ended is None:
+        return ""
+    yours = f" ({labelled} from this tab)" if labelled else ""
+    lines = [
+        "### What your labels did",
+        f"{ended} at environment step {snapshot.env_step:,} of {snapshot.total_steps:,}, with "
+        f"{snapshot.labels_used} labels in all{yours}.",
+    ]
+    success = snapshot.success
+    if len(success):
+        last = success.values[-LAST_EVALUATIONS:]
+        each = ", ".join(percent(float(v)) for v in last)
+        lines.append(
+            f"At its last {len(last)} evaluations the robot succeeded in {each} of its episodes "
+            f"(mean {percent(float(last.mean()))}); at the first, {percent(float(success.values[0]))}. "
+            "The curve below shows the way there, and the clip what it does now."
+        )
+    else:
+        lines.append("No evaluation has run yet, so there is no success rate to show.")
+    return "\n\n".join(lines)
+
+
 class ProgressView:
     """The Progress tab: summary, label budget, and the learning curves."""
 
     def __init__(self, gui: viser.GuiApi) -> None:
+        self._outcome = gui.add_markdown("", visible=False)
         self._summary = gui.add_markdown("")
         self._budget = gui.add_progress_bar(0.0, color="teal")
         self._next = gui.add_markdown("")
@@ -110,6 +143,10 @@ class ProgressView:
             self._robot_shown = robot.segment_id
             self._robot.content = eval_clip_html(robot)
             self._robot_title.visible = self._robot.visible = True
+        outcome = outcome_text(snapshot, labelled)
+        if outcome != self._outcome.content:
+            self._outcome.content = outcome
+            self._outcome.visible = bool(outcome)
         self._summary.content = summary_text(snapshot, annotator, labelled)
         budget = 100.0 * snapshot.labels_used / snapshot.budget if snapshot.budget else 0.0
         self._budget.value = budget  # type: ignore[misc]  # viser's setter is typed wider than its getter

@@ -23,11 +23,12 @@ from store_writer import make_segment
 from app.clips import OpenQueries, clip_html, notice_html, wanted
 from app.config import ServeConfig
 from app.labelling import after_choice_text
-from app.panels import summary_text
+from app.panels import outcome_text, summary_text
 from app.runs import FormError, fresh_run_dir, instruction, new_run_config
 from app.server import App, prepare, serve_main
 from app.stats import (
     Agreement,
+    Curve,
     SnapshotReader,
     next_pairs_text,
     oracle_agreement,
@@ -561,3 +562,22 @@ def test_a_new_run_trained_elsewhere_is_refused_before_the_current_one_stops(
     with RunLock(elsewhere), refused:  # held through another open file: as another process would
         app.start_new_run(dataclasses.replace(app.active.config, run_dir=elsewhere))
     assert not launcher.trainers[0].stopped and len(launcher.configs) == 1
+
+
+def test_the_progress_tab_says_what_the_labels_did_once_the_run_ends(
+    tmp_path: Path, segments: list[Segment]
+) -> None:
+    make_run(tmp_path / "run", segments, queries=2)
+    with Store.open(tmp_path / "run") as store:
+        snapshot = SnapshotReader(store, "run").read()
+    assert outcome_text(snapshot, labelled=3) == ""  # still training: the curves speak
+    success = Curve(np.array([2500.0, 5000, 7500, 10_000]), np.array([0.0, 0.8, 0.9, 1.0]))
+    ended = dataclasses.replace(
+        snapshot, status="finished", env_step=10_000, total_steps=10_000, labels_used=40, success=success
+    )
+    text = outcome_text(ended, labelled=3)
+    assert "The run has finished at environment step 10,000 of 10,000, with 40 labels in all (3 from" in text
+    assert "last 3 evaluations the robot succeeded in 80%, 90%, 100% of its episodes (mean 90%)" in text
+    assert "at the first, 0%" in text
+    paused = outcome_text(dataclasses.replace(ended, status="paused", success=Curve.of([])), labelled=0)
+    assert "The operator has paused the run" in paused and "No evaluation has run yet" in paused
