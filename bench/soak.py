@@ -16,13 +16,17 @@ the soak lasts:
 - malformed: random bytes, text frames, truncated msgpack, msgpack that is not a map, unknown
   types and wrong fields, 400 frames, reconnecting when cut off.
 
-After each phase a new operator page is opened and timed until its Run tab shows "Pause training"
-(target: 3 s), and the server's resident memory is read (target: within 50 MB of where it was
-before the first phase; and 1,500 churns add at most 10 MB). At the end every tab must still
-label, every label a tab saw accepted must be in the store with its choice and name, the store
-must hold no other, no pair may have been answered by two tabs, and the server must have dropped
-nothing a browser tab sent (its log names the address of every tab it drops from). A short
-version runs in the test suite (`tests/test_soak.py`).
+Before the first phase the raw client churns 1,500 connections once as a warm-up, reported apart:
+the first tabs that come and go leave the server about 11 MB larger, once, and every later 1,500
+next to nothing, while the Python objects a connection leaves behind come to a few hundred bytes
+(`tests/test_websocket.py` counts them with tracemalloc): the allocators' pools reaching their
+working size, not what connections keep. After each phase a new operator page is opened and timed
+until its Run tab shows "Pause training" (target: 3 s), and the server's resident memory is read
+(target: within 50 MB of where it was before the warm-up; and 1,500 churns add at most 10 MB). At
+the end every tab must still label, every label a tab saw accepted must be in the store with its
+choice and name, the store must hold no other, no pair may have been answered by two tabs, and the
+server must have dropped nothing a browser tab sent (its log names the address of every tab it
+drops from). A short version runs in the test suite (`tests/test_soak.py`).
 """
 
 from __future__ import annotations
@@ -84,6 +88,8 @@ class SoakConfig:
     """Connects and disconnects of one churn phase."""
     malformed: int = 400
     """Malformed frames of one malformed phase."""
+    warmup: int = 1_500
+    """Connects and disconnects before the first measurement (see the module docstring)."""
     pairs: int = 780
     """Pending pairs in the store (enough that the tabs never run out)."""
     seed: int = 0
@@ -113,6 +119,8 @@ class Phase:
     """The server's resident memory afterwards."""
     grown_mb: float
     """How much this phase added to it."""
+    threads: int
+    """The server's threads afterwards."""
 
 
 @dataclasses.dataclass
@@ -120,7 +128,14 @@ class SoakResult:
     """Everything the soak measured; `problems` holds it against the targets."""
 
     config: SoakConfig
+    first_rss_mb: float = 0.0
+    """The server's memory with every tab open, before the warm-up: where it started."""
     start_rss_mb: float = 0.0
+    """The server's memory after the warm-up."""
+    warmup_mb: float = 0.0
+    """What the warm-up added."""
+    threads: int = 0
+    """The server's threads after the warm-up."""
     end_rss_mb: float = 0.0
     baseline_page_seconds: float = 0.0
     phases: list[Phase] = dataclasses.field(default_factory=list)
@@ -151,8 +166,8 @@ class SoakResult:
         for phase in self.phases:
             if phase.page_seconds > config.page_seconds:
                 found.append(f"after {phase.name}: a new operator page took {phase.page_seconds:.1f} s")
-            if phase.rss_mb - self.start_rss_mb > config.memory_mb:
-                found.append(f"after {phase.name}: server memory {phase.rss_mb - self.start_rss_mb:+.0f} MB")
+            if phase.rss_mb - self.first_rss_mb > config.memory_mb:
+                found.append(f"after {phase.name}: server memory {phase.rss_mb - self.first_rss_mb:+.0f} MB")
             if phase.name == "churn" and phase.grown_mb > config.churn_mb:
                 found.append(f"churn added {phase.grown_mb:.1f} MB for {config.churn} connections")
         for what, values in (("lost", self.lost), ("not seen", self.extra), ("answered twice", self.twice)):
@@ -190,13 +205,6 @@ def _serve(serve: Any, log_file: str, conn: Connection) -> None:
         conn.recv()
     finally:
         app.stop()
-
-
-def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no VmRSS for process {pid}")
 
 
 def make_run(run_dir: Path, pairs: int, seed: int) -> Any:
@@ -350,8 +358,12 @@ def _malformed(port: int, token: str, config: SoakConfig, ports: list[int]) -> s
     return _send_all(port, token, lambda i: kinds[i % len(kinds)](i), config.malformed, ports)
 
 
+def _warmup(port: int, token: str, config: SoakConfig, ports: list[int]) -> str:
+    return _churn(port, token, dataclasses.replace(config, churn=config.warmup), ports)
+
+
 ATTACKS: dict[str, Callable[[int, str, SoakConfig, list[int]], str]] = {
-    "flood": _flood, "big": _big, "churn": _churn, "malformed": _malformed,
+    "warmup": _warmup, "flood": _flood, "big": _big, "churn": _churn, "malformed": _malformed,
 }  # fmt: skip
 
 
@@ -487,6 +499,57 @@ def _usable_at_the_end(tab: Tab, result: SoakResult) -> None:
 # The soak.
 
 
+class _Processes:
+    """The server and the raw client, each in a process of its own (spawned: fresh interpreters)."""
+
+    def __init__(self, config: SoakConfig, serve: Any, log_file: Path) -> None:
+        spawn = multiprocessing.get_context("spawn")
+        self._server_pipe, end = spawn.Pipe()
+        self.server = spawn.Process(target=_serve, args=(serve, str(log_file), end), name="soak-server")
+        self.server.start()
+        self._client_pipe: Connection | None = None
+        self.client: Any = None
+        if not self._server_pipe.poll(120):
+            self.close()
+            raise RuntimeError("the server did not start in 120 s")
+        self.url, self.operator_url, token = self._server_pipe.recv()
+        port = int(re.findall(r":(\d+)/", self.url)[0])
+        self._client_pipe, end = spawn.Pipe()
+        self.client = spawn.Process(target=_attack, args=(port, token, config, end), name="soak-client")
+        self.client.start()
+        self.ports: set[int] = set()
+        """Every local port the raw client connected from."""
+
+    def memory(self) -> tuple[float, int]:
+        """The server's resident memory (MB) and threads."""
+        fields = dict(
+            line.split(":", 1) for line in Path(f"/proc/{self.server.pid}/status").read_text().splitlines()
+        )
+        return int(fields["VmRSS"].split()[0]) / 1024, int(fields["Threads"])
+
+    def attack(self, name: str, meanwhile: Callable[[], None], timeout: float) -> tuple[str, float] | None:
+        """Have the raw client run phase `name`, calling `meanwhile` until it is done; None if it is not."""
+        assert self._client_pipe is not None
+        self._client_pipe.send(name)
+        deadline = time.monotonic() + timeout
+        while not self._client_pipe.poll():
+            if time.monotonic() > deadline:
+                return None
+            meanwhile()
+        detail, seconds, ports = self._client_pipe.recv()
+        self.ports.update(ports)
+        return detail, seconds
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.kill()  # between phases, or stuck in one: nothing of it is wanted
+            self.client.join()
+        self._server_pipe.send(None)
+        self.server.join(60)
+        if self.server.is_alive():
+            self.server.kill()
+
+
 def run_soak(
     config: SoakConfig, workdir: Path, report: Callable[[str], None] = lambda line: None
 ) -> SoakResult:
@@ -495,81 +558,76 @@ def run_soak(
     from playwright.sync_api import sync_playwright
 
     from app.config import ServeConfig
-    from rune.store import Store
 
-    rng = np.random.default_rng(config.seed)
     run_dir = workdir / "soak"
-    train = make_run(run_dir, config.pairs, config.seed)
-    log_file = workdir / "server.log"
-    spawn = multiprocessing.get_context("spawn")
-    to_server, server_end = spawn.Pipe()
-    serve = ServeConfig(port=0, train=train, clip_width=64, clip_height=64)
-    server = spawn.Process(target=_serve, args=(serve, str(log_file), server_end), name="soak-server")
-    server.start()
-    attacker = None
+    serve = ServeConfig(
+        port=0, train=make_run(run_dir, config.pairs, config.seed), clip_width=64, clip_height=64
+    )
     result = SoakResult(config)
+    processes = _Processes(config, serve, workdir / "server.log")
     try:
-        if not to_server.poll(120):
-            raise RuntimeError("the server did not start in 120 s")
-        url, operator_url, token = to_server.recv()
-        port = int(re.findall(r":(\d+)/", url)[0])
-        assert server.pid is not None
-        to_attacker, attacker_end = spawn.Pipe()
-        attacker = spawn.Process(target=_attack, args=(port, token, config, attacker_end), name="soak-client")
-        attacker.start()
         with sync_playwright() as playwright:
             browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-            tabs = [Tab(_open_tab(browser, operator_url, "operator"), "operator", True)]
-            tabs += [
-                Tab(_open_tab(browser, url, f"labeller-{i}"), f"labeller-{i}", False)
-                for i in range(1, config.labellers + 1)
-            ]
-            result.baseline_page_seconds = _operator_page_seconds(browser, operator_url)
-            result.start_rss_mb = before = _rss_mb(server.pid)
-            page = result.baseline_page_seconds
-            report(f"{len(tabs)} tabs open; a new operator page in {page:.2f} s; server {before:.0f} MB")
-            deadline, ports = time.monotonic() + config.seconds, []
-            for name in itertools.cycle(PHASES):
-                to_attacker.send(name)
-                phase_deadline = time.monotonic() + config.phase_timeout
-                while not to_attacker.poll() and time.monotonic() < phase_deadline:
-                    _step(tabs, rng, result)
-                if not to_attacker.poll():
-                    result.unfinished = name
-                    break
-                detail, seconds, used = to_attacker.recv()
-                ports += used
-                page_seconds = _operator_page_seconds(browser, operator_url)
-                rss = _rss_mb(server.pid)
-                result.phases.append(Phase(name, detail, seconds, page_seconds, rss, rss - before))
-                report(
-                    f"{name}: {detail} in {seconds:.1f} s; a new operator page in {page_seconds:.2f} s;"
-                    f" server {rss:.0f} MB ({rss - before:+.1f})"
-                )
-                before = rss
-                if name == PHASES[-1] and time.monotonic() > deadline:  # every phase at least once
-                    break
+            tabs = [Tab(_open_tab(browser, processes.operator_url, "operator"), "operator", True)]
+            for i in range(1, config.labellers + 1):
+                tabs.append(Tab(_open_tab(browser, processes.url, f"labeller-{i}"), f"labeller-{i}", False))
+            _phases(config, result, processes, browser, tabs, np.random.default_rng(config.seed), report)
             for tab in tabs:
                 _usable_at_the_end(tab, result)
-            result.end_rss_mb = _rss_mb(server.pid)
+            result.end_rss_mb = processes.memory()[0]
             browser.close()
-        if result.unfinished is None:
-            to_attacker.send(None)
     finally:
-        if attacker is not None:
-            attacker.join(0 if result.unfinished else 30)
-            if attacker.is_alive():
-                attacker.kill()
-        to_server.send(None)
-        server.join(60)
-        if server.is_alive():
-            server.kill()
-    _check_labels(result, tabs, run_dir, Store)
-    _check_drops(result, log_file, set(ports))
+        processes.close()
+    _check_labels(result, tabs, run_dir)
+    _check_drops(result, workdir / "server.log", processes.ports)
     return result
 
 
-def _check_labels(result: SoakResult, tabs: list[Tab], run_dir: Path, store_type: Any) -> None:
+def _phases(
+    config: SoakConfig,
+    result: SoakResult,
+    processes: _Processes,
+    browser: Any,
+    tabs: list[Tab],
+    rng: Any,
+    report: Callable[[str], None],
+) -> None:
+    """The warm-up, then the attack phases in turn until `config.seconds` have passed, each timed."""
+    labelling = lambda: _step(tabs, rng, result)  # noqa: E731
+    memory, threads = processes.memory()
+    if processes.attack("warmup", labelling, config.phase_timeout) is None:
+        result.unfinished = "warmup"
+        return
+    result.start_rss_mb, result.threads = processes.memory()
+    result.first_rss_mb, result.warmup_mb = memory, result.start_rss_mb - memory
+    result.baseline_page_seconds = page = _operator_page_seconds(browser, processes.operator_url)
+    report(
+        f"{len(tabs)} tabs open; warm-up of {config.warmup} connections: server {memory:.0f} ->"
+        f" {result.start_rss_mb:.0f} MB, {threads} -> {result.threads} threads;"
+        f" a new operator page in {page:.2f} s"
+    )
+    before, deadline = result.start_rss_mb, time.monotonic() + config.seconds
+    for name in itertools.cycle(PHASES):
+        done = processes.attack(name, labelling, config.phase_timeout)
+        if done is None:
+            result.unfinished = name
+            return
+        detail, seconds = done
+        page = _operator_page_seconds(browser, processes.operator_url)
+        rss, threads = processes.memory()
+        result.phases.append(Phase(name, detail, seconds, page, rss, rss - before, threads))
+        report(
+            f"{name}: {detail} in {seconds:.1f} s; a new operator page in {page:.2f} s;"
+            f" server {rss:.0f} MB ({rss - before:+.1f}), {threads} threads"
+        )
+        before = rss
+        if name == PHASES[-1] and time.monotonic() > deadline:  # every phase at least once
+            return
+
+
+def _check_labels(result: SoakResult, tabs: list[Tab], run_dir: Path) -> None:
+    from rune.store import Store
+
     seen: dict[int, tuple[str, str]] = {}
     for tab in tabs:
         for query, choice in tab.answered:
@@ -577,7 +635,7 @@ def _check_labels(result: SoakResult, tabs: list[Tab], run_dir: Path, store_type
                 result.twice.append(query)
             seen[query] = (choice, tab.name)
         result.undone += tab.undone
-    with store_type.open(run_dir, create=False) as store:
+    with Store.open(run_dir, create=False) as store:
         stored = {
             lq.query.id: (lq.label.choice, lq.label.annotator) for lq in store.labelled_queries(run_dir.name)
         }
@@ -604,19 +662,32 @@ def _machine() -> str:
 
 
 def summary(result: SoakResult, started: datetime.datetime) -> list[str]:
-    """The soak's table and figures, as printed at the end."""
+    """The soak's table (one row per kind of phase, over its runs) and figures, as printed at the end."""
+    import statistics
+
     minutes = (datetime.datetime.now() - started).total_seconds() / 60
     lines = [
         f"soak: {started:%Y-%m-%d %H:%M}, {minutes:.1f} min, {_machine()}",
-        f"{'phase':<10} {'what the raw client did':<56} {'s':>6} {'new operator page':>18} {'server MB':>10}",
+        f"{'phase':<10} {'runs':>4}  {'what one run did (the last)':<58} {'s, max':>6}"
+        f" {'new operator page, median / max':>32} {'server MB added, max':>21}",
     ]
-    for p in result.phases:
-        page, memory = f"{p.page_seconds:.2f} s", f"{p.rss_mb:.0f} ({p.grown_mb:+.1f})"
-        lines.append(f"{p.name:<10} {p.detail:<56} {p.seconds:6.1f} {page:>18} {memory:>10}")
+    for name in PHASES:
+        runs = [p for p in result.phases if p.name == name]
+        if not runs:
+            continue
+        pages = [p.page_seconds for p in runs]
+        page = f"{statistics.median(pages):.2f} / {max(pages):.2f} s"
+        lines.append(
+            f"{name:<10} {len(runs):>4}  {runs[-1].detail:<58} {max(p.seconds for p in runs):6.1f}"
+            f" {page:>32} {max(p.grown_mb for p in runs):+21.1f}"
+        )
     figures = {
+        "first_rss_mb": round(result.first_rss_mb, 1),
+        "warmup_mb": round(result.warmup_mb, 1),
+        "threads": result.threads,
         "start_rss_mb": round(result.start_rss_mb, 1),
-        "end_rss_mb": round(result.end_rss_mb, 1),
         "peak_rss_mb": round(max([p.rss_mb for p in result.phases] + [result.start_rss_mb]), 1),
+        "end_rss_mb": round(result.end_rss_mb, 1),
         "baseline_page_seconds": round(result.baseline_page_seconds, 2),
         "labels_answered": result.answered,
         "labels_stored": result.stored,

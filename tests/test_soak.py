@@ -35,6 +35,7 @@ def test_a_short_soak_loses_no_label_and_keeps_every_tab_usable(tmp_path: Path) 
         malformed=200,
         pairs=120,
         phase_timeout=60,
+        warmup=100,
     )
     lines: list[str] = []
     result = run_soak(config, tmp_path, report=lines.append)
