@@ -45,6 +45,7 @@ from app.clips import ClipWorker, EvalClip
 from app.config import ServeConfig
 from app.labelling import LabellingView
 from app.messages import ProblemLog, plain
+from app.page import fit_page
 from app.panels import ControlsView, ProgressView
 from app.runs import ActiveRun, FormError, check_config
 from app.session import LabellingSession
@@ -67,7 +68,8 @@ TICK_SECONDS = 0.5
 """How often the monitor reads the run and refreshes the tabs."""
 
 MAIN_WIDTH, SIDE_WIDTH = 860, 330
-"""Pixel widths of the labelling panel (docked left) and the progress panel (docked right)."""
+"""Pixel widths viser gives the labelling panel (docked left) and the progress panel (docked right)
+until the page's stylesheet (`app.page`) fits them to the window."""
 
 TAB_HOLDER = "tab-"
 """How every tab's lease holder id starts (then its client id and a random part)."""
@@ -368,6 +370,7 @@ class App:
             role = self._roles.pop(client.client_id, "labeller")
         gui = client.gui
         gui.configure_theme(control_width="large", show_share_button=False)
+        fit_page(client)
         gui.main_panel.dock_left()
         gui.main_panel.set_width(MAIN_WIDTH)
         holder = f"{TAB_HOLDER}{client.client_id}-{secrets.token_hex(4)}"

@@ -72,12 +72,18 @@ def browser() -> Iterator[Any]:
         browser.close()
 
 
-def open_tab(browser: Any, url: str, name: str | None, dialogs: list[str] | None = None) -> Any:
+def open_tab(
+    browser: Any,
+    url: str,
+    name: str | None,
+    dialogs: list[str] | None = None,
+    viewport: dict[str, int] = VIEWPORT,
+) -> Any:
     """A new browser context on `url`; with a name, labelling started and the first pair shown.
 
     Every alert, confirm or prompt the page opens is dismissed and its text added to `dialogs`.
     """
-    page = browser.new_context(viewport=VIEWPORT).new_page()
+    page = browser.new_context(viewport=viewport).new_page()
     seen = [] if dialogs is None else dialogs
     page.on("dialog", lambda dialog: (seen.append(dialog.message), dialog.dismiss()))
     page.goto(url)
@@ -122,9 +128,6 @@ def labels(app: App) -> dict[int, tuple[str, str, str]]:
 @pytest.fixture(scope="module")
 def ada(browser: Any, served: tuple[App, FakeLauncher]) -> Iterator[Any]:
     page = open_tab(browser, served[0].operator_url, "Ada Lovelace")
-    close = page.locator(".mantine-Notification-closeButton")  # "software WebGL", from headless Chromium
-    if close.count():
-        close.first.click()
     yield page
     page.context.close()
 
@@ -141,6 +144,33 @@ def test_the_page_connects_and_shows_a_large_clip(ada: Any, tmp_path: Path) -> N
     shot = tmp_path / "labelling.png"
     page.screenshot(path=str(shot))
     shutil.copy(shot, SCREENSHOT_COPY)
+
+
+LAYOUT = """(() => {
+  const box = (e) => e.getBoundingClientRect();
+  const region = (edge) => box(document.querySelector(`[data-dock-region=${edge}]`));
+  const [main, side] = [region("left"), region("right")];
+  const curves = [...document.querySelectorAll(".uplot")].map((e) => box(e).width).filter((w) => w > 0);
+  return {pair: box(document.querySelector(".rune-pair video")).width, gap: side.left - main.right,
+          curve: Math.min(...curves), text: document.body.innerText};
+})()"""
+
+
+@pytest.mark.parametrize("width, height", [(1280, 800), (1024, 768)])
+def test_the_pair_and_the_panel_share_the_window_without_a_webgl_notice(
+    browser: Any, served: tuple[App, FakeLauncher], tmp_path: Path, width: int, height: int
+) -> None:
+    page = open_tab(browser, served[0].operator_url, "Hal", viewport={"width": width, "height": height})
+    try:
+        page.wait_for_timeout(1000)  # viser shows its notice once its canvas has a WebGL context
+        layout = page.evaluate(LAYOUT)
+        page.screenshot(path=str(tmp_path / f"labelling-{width}x{height}.png"))
+        assert "WebGL" not in layout["text"]
+        assert layout["pair"] >= 800  # at least 400 px a segment
+        assert layout["gap"] == 0  # no empty 3D canvas between the pair and the side panel
+        assert layout["curve"] >= (380 if width >= 1280 else 190)
+    finally:
+        page.context.close()
 
 
 def test_the_name_prompt_is_found_by_its_label(browser: Any, served: tuple[App, FakeLauncher]) -> None:
