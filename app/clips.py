@@ -376,21 +376,28 @@ class ClipWorker:
 SPEEDS = {"0.5x": 0.5, "1x": 1.0, "2x": 2.0}
 """Playback speeds offered, by button label."""
 
+NOTE_COLOUR = "#495057"
+"""Grey of the small notes under a clip: 7.9:1 on white (WCAG AA asks 4.5:1 of small text)."""
+
 
 def _media(clip: bytes, css_class: str, alt: str, video_attributes: str = "") -> tuple[str, bool]:
     """A clip inline as a data URI: a looping, muted, autoplaying `<video>` (with
-    `video_attributes`), or an `<img>` for a GIF; and whether it is a video."""
+    `video_attributes`), or an `<img>` for a GIF; and whether it is a video. `alt` (plain text) is
+    what a screen reader says of it."""
     fmt = clip_format(clip) or "mp4"
     source = f"data:{MIME_TYPES[fmt]};base64,{base64.b64encode(clip).decode('ascii')}"
     style = "width:100%;display:block;border-radius:6px;background:#111"
+    said = html.escape(alt, quote=True)
     if fmt == "gif":
-        return f'<img class="{css_class}" src="{source}" alt="{alt}" style="{style}">', False
+        return f'<img class="{css_class}" src="{source}" alt="{said}" style="{style}">', False
     attributes = " ".join(filter(None, ["autoplay loop muted playsinline", video_attributes]))
-    return f'<video class="{css_class}" src="{source}" {attributes} style="{style}"></video>', True
+    video = f'<video class="{css_class}" src="{source}" {attributes} aria-label="{said}" style="{style}">'
+    return f"{video}</video>", True
 
 
-def clip_html(query_id: int, clip: bytes, speed: float, nonce: int) -> str:
-    """A pair's clip inline as a data URI: a looping, muted, autoplaying `<video>` at `speed`.
+def clip_html(query_id: int, clip: bytes, speed: float, nonce: int, alt: str) -> str:
+    """A pair's clip inline as a data URI: a looping, muted, autoplaying `<video>` at `speed`, which
+    a screen reader describes as `alt` (plain text: which two segments, the question).
 
     Viser inserts the HTML as `innerHTML`, where `<script>` never runs but inline event handlers
     do: `onloadedmetadata` sets the playback rate. A new `nonce` makes new HTML, so the browser
@@ -398,9 +405,9 @@ def clip_html(query_id: int, clip: bytes, speed: float, nonce: int) -> str:
     ffmpeg cannot write H.264) shows as an image, at its own speed.
     """
     video = f'disablepictureinpicture onloadedmetadata="this.playbackRate={speed:g}"'
-    media, is_video = _media(clip, "rune-clip", "the pair", video)
+    media, is_video = _media(clip, "rune-clip", alt, video)
     speed_note = f"playing at {speed:g}x" if is_video else ""
-    note_style = "text-align:center;color:#868e96;font-size:0.85em;margin-top:2px"
+    note_style = f"text-align:center;color:{NOTE_COLOUR};font-size:0.85em;margin-top:2px"
     return (
         f'<div class="rune-pair" data-query-id="{query_id}" data-nonce="{nonce}">{media}'
         f'<div style="{note_style}">{speed_note}</div></div>'
@@ -412,7 +419,7 @@ def eval_clip_html(clip: EvalClip) -> str:
     media, _ = _media(clip.clip, "rune-eval", "the latest evaluation")
     outcome = "solved the task" if clip.solved else "did not solve the task"
     note = f"evaluation at step {clip.env_step:,}: {outcome} (shown at {EVAL_STRIDE}x)"
-    note_style = "color:#868e96;font-size:0.85em;margin-top:2px"
+    note_style = f"color:{NOTE_COLOUR};font-size:0.85em;margin-top:2px"
     caption = f'<div style="{note_style}">{html.escape(note)}</div>'
     return f'<div data-segment-id="{clip.segment_id}">{media}{caption}</div>'
 

@@ -20,7 +20,7 @@ from app.runs import ActiveRun, instruction
 from app.session import LabellingSession, Screen, Update
 from app.session import after_choice_text as after_choice_text
 from app.stats import RunSnapshot
-from rune.types import Choice
+from rune.types import Choice, Query
 
 CHOICES: tuple[tuple[Choice, str, Literal["1", "2", "3", "4"]], ...] = (
     ("left", "Left is better", "1"),
@@ -62,6 +62,14 @@ def link_labels_to_inputs(client: viser.ClientHandle) -> None:
     from viser import _messages
 
     client.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=LINK_LABELS_JS))
+
+
+def pair_description(query: Query, question: str) -> str:
+    """What a screen reader says of a pair's clip: which two segments, side by side, and the question."""
+    return (
+        f"Pair #{query.id}: segment {query.segment0_id} on the left and segment {query.segment1_id}"
+        f" on the right, side by side. {question}"
+    )
 
 
 class LabellingView:
@@ -200,9 +208,10 @@ class LabellingView:
 
     def _draw_screen(self, screen: Screen) -> None:
         query_id = None if screen.query is None else screen.query.id
-        if screen.clip is not None and query_id is not None:
+        if screen.clip is not None and screen.query is not None:
             self._nonce += 1
-            self._clip.content = clip_html(query_id, screen.clip, self.speed, self._nonce)
+            alt = pair_description(screen.query, instruction(self._run.config.task))
+            self._clip.content = clip_html(screen.query.id, screen.clip, self.speed, self._nonce, alt)
         elif screen.away:
             self._clip.content = notice_html(f"{screen.notice} Press “{CONTINUE_LABEL}” when you are back.")
         else:

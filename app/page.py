@@ -1,11 +1,15 @@
-"""What the app changes in viser's page: the layout of its two docked panels, and viser's WebGL notice.
+"""What the app changes in viser's page: the layout of its two docked panels, viser's WebGL notice,
+and what a screen reader or a low-vision reader meets in viser's own widgets.
 
 viser draws a 3D canvas between the docked panels and warns, on every machine that renders WebGL
 in software, that "Performance may be degraded". Nothing in this app draws in 3D (the clips are
 videos), but the canvas cannot go: viser counts a tab as connected only once the canvas has sent
 its first camera message. So the canvas stays where viser puts it and keeps drawing, and the
 labelling panel is widened over it (the docked panels lie above the canvas), up to the side panel;
-the notice is closed as soon as it shows. Neither depends on the run: the script is static.
+the notice is closed as soon as it shows. viser also leaves its icon buttons and progress bars
+unnamed and draws small text in shades below WCAG AA's contrast: the script names them and darkens
+those shades (axe-core checks the page in tests/test_browser.py). None of it depends on the run:
+the script is static.
 """
 
 from __future__ import annotations
@@ -30,6 +34,31 @@ LAYOUT_CSS = f"""
 canvas, and each panel fills its region; `!important` because viser sets these widths inline, from
 the server's `set_width`. The regions' resize handles go: the widths follow the window instead."""
 
+READABLE_CSS = """
+html:root[data-mantine-color-scheme] {
+  --mantine-color-dimmed: var(--mantine-color-gray-7) !important;
+  --mantine-color-blue-filled: var(--mantine-color-blue-8) !important;
+  --mantine-color-blue-filled-hover: var(--mantine-color-blue-9) !important;
+  --mantine-color-blue-outline: var(--mantine-color-blue-8) !important;
+  --mantine-color-gray-filled: var(--mantine-color-gray-7) !important;
+  --mantine-color-gray-filled-hover: var(--mantine-color-gray-8) !important;
+  --mantine-color-green-filled: var(--mantine-color-green-9) !important;
+  --mantine-color-green-filled-hover: var(--mantine-color-green-9) !important;
+}
+"""
+"""Mantine's shades for the colours the app's widgets use, one or two darker: at least 4.5:1 against
+white for small text (WCAG AA), where Mantine's defaults give 3.3 to 4.2."""
+
+ICON_NAMES = {
+    "list-search": "Commands",
+    "adjustments": "Configuration and diagnostics",
+    "arrow-back": "Back to the labelling panel",
+}
+"""Names for viser's icon-only buttons, by their Tabler icon: viser puts the name in a tooltip only."""
+
+PROGRESS_NAME = "Labels given, of the run's budget"
+"""The name of the page's one progress bar (the Progress tab's label budget), which viser leaves unnamed."""
+
 SOFTWARE_GL_NOTICE = "Software WebGL rendering detected"
 """The title of viser's notice about software WebGL, which this app has no use for."""
 
@@ -38,20 +67,36 @@ PAGE_JS = f"""
   if (document.getElementById("rune-layout")) return;
   const style = document.createElement("style");
   style.id = "rune-layout";
-  style.textContent = {json.dumps(LAYOUT_CSS)};
+  style.textContent = {json.dumps(LAYOUT_CSS + READABLE_CSS)};
   document.head.appendChild(style);
-  const close = () => {{
+  const icons = {json.dumps(ICON_NAMES)};
+  const fix = () => {{
     for (const notice of document.querySelectorAll(".mantine-Notification-root")) {{
       if (!notice.textContent.includes({json.dumps(SOFTWARE_GL_NOTICE)})) continue;
       notice.style.display = "none";
       notice.querySelector(".mantine-Notification-closeButton")?.click();
     }}
+    for (const button of document.querySelectorAll("button:not([aria-label])")) {{
+      if (button.textContent.trim()) continue;
+      const classes = [...(button.querySelector("svg")?.classList ?? [])];
+      const icon = classes.find((c) => c.startsWith("tabler-icon-"));
+      const name = icon && icons[icon.slice("tabler-icon-".length)];
+      if (name) button.setAttribute("aria-label", name);
+    }}
+    for (const bar of document.querySelectorAll("[role=progressbar]:not([aria-label])")) {{
+      bar.setAttribute("aria-label", {json.dumps(PROGRESS_NAME)});
+    }}
+    // A scrolling panel takes the focus, so that the keyboard can scroll it.
+    for (const area of document.querySelectorAll(".mantine-ScrollArea-viewport:not([tabindex])")) {{
+      area.tabIndex = 0;
+    }}
   }};
-  close();
-  new MutationObserver(close).observe(document.body, {{ childList: true, subtree: true }});
+  fix();
+  new MutationObserver(fix).observe(document.body, {{ childList: true, subtree: true }});
 }})();
 """
-"""Adds `LAYOUT_CSS` to the page once, and closes the software-WebGL notice whenever it shows."""
+"""Adds `LAYOUT_CSS` and `READABLE_CSS` to the page once; as the page changes, closes the
+software-WebGL notice and names what viser leaves unnamed (`ICON_NAMES`, `PROGRESS_NAME`)."""
 
 
 def run_page_script(client: viser.ClientHandle, source: str) -> None:
@@ -63,5 +108,6 @@ def run_page_script(client: viser.ClientHandle, source: str) -> None:
 
 
 def fit_page(client: viser.ClientHandle) -> None:
-    """Give the tab's width to the pair and the side panel, and close viser's WebGL notice."""
+    """Give the tab's width to the pair and the side panel, close viser's WebGL notice, and make
+    viser's widgets readable and named for a screen reader."""
     run_page_script(client, PAGE_JS)

@@ -369,7 +369,7 @@ class App:
         with self._lock:
             role = self._roles.pop(client.client_id, "labeller")
         gui = client.gui
-        gui.configure_theme(control_width="large", show_share_button=False)
+        gui.configure_theme(control_width="large", show_share_button=False, show_logo=False)
         fit_page(client)
         gui.main_panel.dock_left()
         gui.main_panel.set_width(MAIN_WIDTH)

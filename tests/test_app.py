@@ -266,10 +266,11 @@ def test_agreement_and_disagreement_appear_only_after_a_choice(
 
 
 def test_clip_html_is_a_looping_inline_video_at_the_chosen_speed() -> None:
-    html = clip_html(7, b"\x00\x01mp4", speed=0.5, nonce=3)
+    html = clip_html(7, b"\x00\x01mp4", speed=0.5, nonce=3, alt='Pair #7: "left" & right')
     assert 'data-query-id="7"' in html and "data:video/mp4;base64,AAFtcDQ=" in html
+    assert 'aria-label="Pair #7: &quot;left&quot; &amp; right"' in html
     assert all(word in html for word in ("autoplay", "loop", "muted", "playsinline", "playbackRate=0.5"))
-    assert clip_html(7, b"x", 1.0, 1) != clip_html(7, b"x", 1.0, 2)  # a new nonce restarts the clip
+    assert clip_html(7, b"x", 1.0, 1, "a") != clip_html(7, b"x", 1.0, 2, "a")  # a new nonce restarts the clip
     assert "&lt;b&gt;" in notice_html("<b>")
 
 

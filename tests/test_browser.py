@@ -184,6 +184,32 @@ def test_the_name_prompt_is_found_by_its_label(browser: Any, served: tuple[App, 
         page.context.close()
 
 
+SERIOUS = ("serious", "critical")
+
+
+def serious_violations(page: Any) -> list[str]:
+    """axe-core's serious and critical findings on the page as it is, one line each."""
+    axe = pytest.importorskip("axe_playwright_python.sync_playwright").Axe()
+    found = axe.run(page).response["violations"]
+    return [f"{v['id']}: {v['nodes'][0]['html']}" for v in found if v["impact"] in SERIOUS]
+
+
+def test_the_name_prompt_and_a_pair_pass_axe(
+    browser: Any, served: tuple[App, FakeLauncher], ada: Any
+) -> None:
+    page = open_tab(browser, served[0].url, None)
+    try:
+        page.wait_for_timeout(1000)  # viser's notices come once its canvas has drawn
+        assert serious_violations(page) == []
+    finally:
+        page.context.close()
+    query = shown_query(ada)
+    assert serious_violations(ada) == []
+    said = ada.locator(".rune-pair video").get_attribute("aria-label")
+    assert said.startswith(f"Pair #{query}: segment ")
+    assert said.endswith("Which robot closes the door better?")
+
+
 def test_labels_by_click_and_by_hotkey_are_stored_with_the_name(
     ada: Any, served: tuple[App, FakeLauncher]
 ) -> None:
