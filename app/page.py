@@ -22,6 +22,13 @@ SIDE_MIN, SIDE_GAP, SIDE_MAX = 216, 860, 420
 """The side panel's width in pixels: the window's width less `SIDE_GAP` (the labelling panel's
 share, 400 px a segment of the pair and its margins), kept within `SIDE_MIN` and `SIDE_MAX`."""
 
+NARROW, SIDE_BELOW = 800, 280
+"""In a window at most `NARROW` px wide (a tablet) the side panel goes under the labelling panel,
+across the whole width, `SIDE_BELOW` px tall (or half the window, if that is taller): side by
+side, the pair would be too small to judge. Each panel scrolls on its own."""
+
+_TOP = f"max(50%, calc(100% - {SIDE_BELOW}px))"
+
 _SIDE = f"clamp({SIDE_MIN}px, calc(100% - {SIDE_GAP}px), {SIDE_MAX}px)"
 
 LAYOUT_CSS = f"""
@@ -29,10 +36,15 @@ LAYOUT_CSS = f"""
 [data-dock-region="left"] {{ width: calc(100% - {_SIDE}) !important; }}
 [data-dock-region] > div:nth-child(2) > div {{ width: 100% !important; }}
 [data-dock-region] > div:nth-child(3) {{ display: none; }}
+@media (max-width: {NARROW}px) {{
+  [data-dock-region="left"] {{ width: 100% !important; bottom: auto !important; height: {_TOP}; }}
+  [data-dock-region="right"] {{ width: 100% !important; top: {_TOP} !important; }}
+}}
 """
 """The labelling panel (docked left) takes the width the side panel (docked right) leaves, over the
 canvas, and each panel fills its region; `!important` because viser sets these widths inline, from
-the server's `set_width`. The regions' resize handles go: the widths follow the window instead."""
+the server's `set_width`. The regions' resize handles go: the widths follow the window instead.
+A narrow window stacks the two (`NARROW`)."""
 
 READABLE_CSS = """
 html:root[data-mantine-color-scheme] {

@@ -152,7 +152,8 @@ LAYOUT = """(() => {
   const [main, side] = [region("left"), region("right")];
   const curves = [...document.querySelectorAll(".uplot")].map((e) => box(e).width).filter((w) => w > 0);
   return {pair: box(document.querySelector(".rune-pair video")).width, gap: side.left - main.right,
-          curve: Math.min(...curves), text: document.body.innerText};
+          curve: Math.min(...curves), text: document.body.innerText, below: side.top - main.bottom,
+          side: side.width};
 })()"""
 
 
@@ -169,6 +170,19 @@ def test_the_pair_and_the_panel_share_the_window_without_a_webgl_notice(
         assert layout["pair"] >= 800  # at least 400 px a segment
         assert layout["gap"] == 0  # no empty 3D canvas between the pair and the side panel
         assert layout["curve"] >= (380 if width >= 1280 else 190)
+    finally:
+        page.context.close()
+
+
+def test_a_narrow_window_puts_the_panel_under_the_pair(
+    browser: Any, served: tuple[App, FakeLauncher], tmp_path: Path
+) -> None:
+    page = open_tab(browser, served[0].url, "Ida", viewport={"width": 768, "height": 1024})
+    try:
+        layout = page.evaluate(LAYOUT)
+        page.screenshot(path=str(tmp_path / "labelling-768x1024.png"))
+        assert layout["below"] == 0 and layout["side"] == 768  # stacked, each across the window
+        assert layout["pair"] >= 760
     finally:
         page.context.close()
 
