@@ -4,6 +4,9 @@ The view builds the widgets and draws what its `app.session.LabellingSession` sa
 hotkey calls the session once and draws the `Update` it returns, and so do the monitor's tick
 and the clip worker's news. The session holds the lease, the undo and the idle time; rendering
 happens in the clip worker, never here.
+
+Once the session ends the labelling, the choices go and the area shows what the labels did, as
+the Progress tab says it, with its clip of the robot now.
 """
 
 from __future__ import annotations
@@ -14,8 +17,9 @@ from typing import Any, Literal
 
 import viser
 
-from app.clips import SPEEDS, clip_html, notice_html
+from app.clips import SPEEDS, EvalClip, clip_html, eval_clip_html, notice_html
 from app.messages import plain
+from app.panels import outcome_text
 from app.runs import ActiveRun, instruction
 from app.session import LabellingSession, Screen, Update
 from app.session import after_choice_text as after_choice_text
@@ -31,6 +35,10 @@ CHOICES: tuple[tuple[Choice, str, Literal["1", "2", "3", "4"]], ...] = (
 """Each choice with its button label and hotkey."""
 
 UNDO_LABEL = "Undo last label"
+
+ROBOT_WIDTH = 560
+"""The widest the labelling area shows the robot's latest evaluation episode, in pixels: it sits
+under what the labels did, which should stay in view."""
 
 CONTINUE_LABEL = "Continue labelling"
 
@@ -81,6 +89,13 @@ class LabellingView:
         self._run: ActiveRun = session.run
         """The run the title names."""
         self._nonce = 0
+        self._snapshot = RunSnapshot(self._run.run_id, exists=False)
+        """The run as the monitor last read it."""
+        self._robot: EvalClip | None = None
+        """The latest evaluation episode, for the end of the labelling."""
+        self._robot_shown: int | None = None
+        self._ended = False
+        """The labelling area shows what the labels did instead of a pair and the choices."""
         self._lock = threading.Lock()  # a session call and its drawing, one at a time
         self._build(client.gui)
 
@@ -100,6 +115,9 @@ class LabellingView:
         self._title = gui.add_markdown(f"#### {plain(instruction(self._run.config.task))}")
         self._status = gui.add_markdown("")
         self._clip = gui.add_html(notice_html("Type your name below and press Start labelling."))
+        self._outcome = gui.add_markdown("", visible=False)
+        self._robot_title = gui.add_markdown("**What the robot does now**", visible=False)
+        self._robot_clip = gui.add_html("", visible=False)
         self._name = gui.add_text("Your name", "", hint="Recorded with every label you give")
         link_labels_to_inputs(self.client)
         self._start = gui.add_button("Start labelling", color="green")
@@ -173,9 +191,11 @@ class LabellingView:
 
     # Calls from the app's threads.
 
-    def refresh(self, snapshot: RunSnapshot) -> None:
-        """The monitor's tick: the session follows the run and its idle time; the status line."""
+    def refresh(self, snapshot: RunSnapshot, robot: EvalClip | None = None) -> None:
+        """The monitor's tick: the session follows the run and its idle time; the status line;
+        once no more labels are asked, what they did (`robot`: the latest evaluation episode)."""
         with self._lock:
+            self._snapshot, self._robot = snapshot, robot
             update = self.session.tick(snapshot)
             if update is None:  # closed
                 return
@@ -207,6 +227,11 @@ class LabellingView:
             self._note.content = update.note
 
     def _draw_screen(self, screen: Screen) -> None:
+        if screen.ended != self._ended:
+            self._show_ended(screen.ended)
+        if screen.ended:
+            self._draw_outcome(screen.notice or "")
+            return
         query_id = None if screen.query is None else screen.query.id
         if screen.clip is not None and screen.query is not None:
             self._nonce += 1
@@ -220,6 +245,27 @@ class LabellingView:
             button.disabled = not screen.answerable
         self._continue.visible = screen.away
 
+    def _show_ended(self, ended: bool) -> None:
+        """Swap the pair and its choices for what the labels did, or back (a new run)."""
+        self._ended = ended
+        self._clip.visible = not ended
+        self._outcome.visible = ended
+        self._robot_title.visible = self._robot_clip.visible = ended and self._robot_shown is not None
+        started = self.session.annotator is not None
+        for button in (*self._choices, self._playback, self._undo):
+            button.visible = started and not ended
+        self._continue.visible = False
+
+    def _draw_outcome(self, notice: str) -> None:
+        """The Progress tab's account of the labels, and its clip of the robot, in the labelling area."""
+        outcome = outcome_text(self._snapshot, self.session.labelled)
+        self._outcome.content = f"**{notice}**\n\n{outcome}" if outcome else f"**{notice}**"
+        robot = self._robot
+        if robot is not None and robot.segment_id != self._robot_shown:
+            self._robot_shown = robot.segment_id
+            self._robot_clip.content = f'<div style="max-width:{ROBOT_WIDTH}px">{eval_clip_html(robot)}</div>'
+            self._robot_title.visible = self._robot_clip.visible = True
+
     def _status_text(self, snapshot: RunSnapshot) -> str:
         same_run = snapshot.exists and snapshot.run_id == self._run.run_id
         session = self.session
@@ -227,9 +273,10 @@ class LabellingView:
         if session.current is not None:
             parts.append(f"Pair #{session.current.id}")
         continuous = snapshot.schedule is not None and snapshot.schedule.continuous
-        if same_run and continuous:
+        queue = same_run and not session.ended  # once no label is asked, the pairs left are never shown
+        if queue and continuous:
             parts.append(f"{snapshot.session_waiting} pairs in the queue")
-        elif same_run and snapshot.session is not None and snapshot.session_waiting:
+        elif queue and snapshot.session is not None and snapshot.session_waiting:
             parts.append(f"{snapshot.session_waiting} unanswered in feedback session {snapshot.session}")
         if session.annotator is not None:
             parts.append(f"{plain(session.annotator)}: {session.labelled} labels")

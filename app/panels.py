@@ -85,13 +85,17 @@ def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) ->
 ENDED = {"finished": "The run has finished", "paused": "The operator has paused the run"}
 """Run statuses at which the Progress tab says what the labels did, and how it says the run stopped."""
 
+SPENT = "The run got the last label of its budget"
+"""How the summary says a run that trains on has all its labels (it says what they did, too)."""
+
 LAST_EVALUATIONS = 3
 """Evaluations the end-of-run summary averages (the results protocol's)."""
 
 
 def outcome_text(snapshot: RunSnapshot, labelled: int) -> str:
-    """What the labels did, once the run has ended or been paused; "" while it trains."""
-    ended = ENDED.get(snapshot.status)
+    """What the labels did, once the run has ended, been paused or spent its label budget; "" while
+    it trains and asks for labels. The labelling area shows it too, when no more labels are asked."""
+    ended = ENDED.get(snapshot.status) or (SPENT if snapshot.budget_spent else None)
     if not snapshot.exists or ended is None:
         return ""
     yours = f" ({labelled} from this tab)" if labelled else ""
@@ -107,7 +111,7 @@ def outcome_text(snapshot: RunSnapshot, labelled: int) -> str:
         lines.append(
             f"At its last {len(last)} evaluations the robot succeeded in {each} of its episodes "
             f"(mean {percent(float(last.mean()))}); at the first, {percent(float(success.values[0]))}. "
-            "The curve below shows the way there, and the clip what it does now."
+            "The success curve shows the way there, and the clip what it does now."
         )
     else:
         lines.append("No evaluation has run yet, so there is no success rate to show.")

@@ -104,7 +104,7 @@ class Tab:
 
     def refresh(self, snapshot: RunSnapshot, trainer: TrainerStatus, robot: EvalClip | None = None) -> None:
         """Bring every view up to date (`robot`: the latest evaluation episode, rendered)."""
-        self.labelling.refresh(snapshot)
+        self.labelling.refresh(snapshot, robot)
         self.progress.render(snapshot, self.labelling.annotator, self.labelling.labelled, robot)
         if self.controls is not None:
             self.controls.render(snapshot, trainer)

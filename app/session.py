@@ -5,6 +5,8 @@ pair, and a closed tab's lease goes back to the queue. A lease ends `lease_secon
 person's last interaction with the tab (a choice, undo, replay, "continue"), however long the tab
 stays open: a forgotten tab gives its pair back and claims nothing until the person continues.
 When the app starts another run, the session gives up its pair in the old one and follows.
+Once the run asks for no more labels (its budget is spent, or it has finished), the session gives
+its pair back and ends the labelling, whatever the idle time: that is never a forgotten tab.
 
 `LabellingSession` makes the store calls and keeps this state; every method returns an `Update`
 saying what the tab should show, and `app.labelling.LabellingView` draws it. Nothing here
@@ -89,10 +91,15 @@ class Screen:
     """The choices count: the pair has been on screen (its clip, or why it cannot be shown)."""
     away: bool
     """The tab gave its pair back for want of a click and waits for the person to continue."""
+    ended: bool = False
+    """The run asks no one for labels any more (its budget is spent, or it has finished): the tab
+    shows what the labels did instead of the choices."""
 
     def __post_init__(self) -> None:
         if (self.clip is None) == (self.notice is None):
             raise ValueError("a screen shows either a clip or a notice")
+        if self.ended and (self.query is not None or self.away):
+            raise ValueError("an ended run has no pair to show and no lease to give back")
         if self.clip is not None and self.query is None:
             raise ValueError("a clip belongs to a pair")
         if self.answerable and self.query is None:
@@ -176,6 +183,15 @@ class LabellingSession:
         """True once the lease time passed without an interaction, until the person continues."""
         return self._away
 
+    @property
+    def ended(self) -> bool:
+        """True while the run, as last read, asks for no more labels: its budget is spent or it has
+        finished. Nobody is then sent away for want of a click."""
+        snapshot = self._snapshot
+        if not snapshot.exists or snapshot.run_id != self._run.run_id:
+            return False
+        return snapshot.status == "finished" or snapshot.budget_spent
+
     # The person's actions.
 
     def start(self, name: str) -> Update | None:
@@ -212,10 +228,11 @@ class LabellingSession:
     def undo(self) -> Update | None:
         """Take back this tab's last label, while its feedback session is open, and show its pair again.
 
-        None when it is ignored: labelling not started, the person away, or the tab closed.
+        None when it is ignored: labelling not started, the person away, the run asking for no
+        more labels, or the tab closed.
         """
         with self._lock:
-            if self._closed or self._annotator is None or self._away:
+            if self._closed or self._annotator is None or self._away or self.ended:
                 return None
             self._active_at = self._clock()
             return self._finish(self._undo)
@@ -261,7 +278,7 @@ class LabellingSession:
         None when that changes nothing here.
         """
         with self._lock:
-            if self._closed or self._annotator is None or not self._run.human or self._away:
+            if self._closed or self._annotator is None or not self._run.human or self._away or self.ended:
                 return None
             if self._current is None:
                 return self._finish(self._advance)
@@ -288,7 +305,12 @@ class LabellingSession:
     def _tick(self) -> None:
         if (run := self._active()) is not self._run:
             self._follow(run)
-        if self._annotator is None or not self._run.human or self._away:
+        if self._annotator is None or not self._run.human:
+            return
+        if self.ended:  # even for a tab that was sent away: the person did nothing wrong
+            self._end()
+            return
+        if self._away:
             return
         snapshot = self._snapshot
         if self._current is not None and self._lease_left() <= 0:  # idle with nothing shown is not away
@@ -344,6 +366,9 @@ class LabellingSession:
         say why there is none). Leases are never renewed: a tab nobody uses must give its pair back."""
         if self._away:
             return
+        if self.ended:
+            self._end()
+            return
         self._current, self._shown_at = None, None
         if (left := self._lease_left()) <= 0:
             self._step_away()
@@ -364,6 +389,22 @@ class LabellingSession:
         text = f"Nothing was chosen for {_minutes(self.lease_seconds)}"
         text += ", so your pair went back to the others." if held else "; new pairs are waiting."
         self._screen = Screen(None, None, text, answerable=False, away=True)
+
+    def _end(self) -> None:
+        """The run asks for no more labels: give back the pair this tab holds (its session is
+        closed, so nobody would be shown it again) and say why there are no choices."""
+        if self._current is not None:
+            self._release()
+        self._away, self._current, self._shown_at = False, None, None
+        snapshot = self._snapshot
+        if snapshot.status == "finished":
+            text = "The run is finished: thank you for labelling! Here is what the labels did."
+        else:
+            text = (
+                f"The run has all its {snapshot.budget} labels: thank you for labelling! It trains on"
+                " with them; here is what they did so far."
+            )
+        self._screen = Screen(None, None, text, answerable=False, away=False, ended=True)
 
     def _release(self) -> None:
         try:
@@ -397,8 +438,6 @@ class LabellingSession:
         snapshot = self._snapshot
         if not snapshot.exists or snapshot.run_id != self._run.run_id:
             return "Waiting for the trainer to start the run…"
-        if snapshot.status == "finished":
-            return "The run is finished: thank you for labelling!"
         if snapshot.status == "failed":
             return "The trainer has stopped; the operator can resume it (Run tab). Your labels are saved."
         phase = snapshot.phase or "starting"

@@ -230,6 +230,11 @@ class RunSnapshot:
     agreement: Mapping[str, Agreement] = dataclasses.field(default_factory=dict)
     """Each annotator's agreement with the oracle."""
 
+    @property
+    def budget_spent(self) -> bool:
+        """The run has all the labels its budget allows: it asks nobody for more."""
+        return self.exists and self.budget > 0 and self.labels_used >= self.budget
+
 
 class SnapshotReader:
     """Reads `RunSnapshot`s of one run, remembering what never changes (segment returns, old events)."""

@@ -582,3 +582,6 @@ def test_the_progress_tab_says_what_the_labels_did_once_the_run_ends(
     assert "at the first, 0%" in text
     paused = outcome_text(dataclasses.replace(ended, status="paused", success=Curve.of([])), labelled=0)
     assert "The operator has paused the run" in paused and "No evaluation has run yet" in paused
+    spent = outcome_text(dataclasses.replace(snapshot, labels_used=40, budget=40), labelled=0)
+    assert spent.startswith("### What your labels did\n\nThe run got the last label of its budget at")
+    assert "with 40 labels in all." in spent

@@ -20,7 +20,9 @@ from test_app import FakeLauncher, make_run, rollout_segments, wait_until
 
 from app.config import ServeConfig
 from app.server import App
+from rune import metrics
 from rune.store import Store
+from rune.train import EVAL_CLIP_EVENT
 
 playwright_sync = pytest.importorskip("playwright.sync_api")
 
@@ -403,6 +405,39 @@ def test_a_forgotten_tab_gives_its_pair_back_within_the_lease_time(browser: Any,
             assert [store.get_query(i).status for i in (1, 2)] == ["pending", "pending"]
             page.get_by_role("button", name="Continue labelling", exact=True).click()
             assert shown_query(page) == held and store.get_query(held).status == "leased"
+    finally:
+        if page is not None:
+            page.context.close()
+        app.stop()
+
+
+def test_a_spent_budget_shows_what_the_labels_did_in_place_of_the_pair(browser: Any, tmp_path: Path) -> None:
+    config = make_run(tmp_path / "runs" / "spent", rollout_segments(steps=30), queries=3, feedback=1)
+    with Store.open(config.resolved_run_dir()) as store:
+        for step, success in [(2000, 0.0), (4000, 0.5), (6000, 1.0)]:
+            store.add_metrics("spent", step, {metrics.EVAL_SUCCESS: success})
+        store.add_event("spent", EVAL_CLIP_EVENT, "1 6000 solved")  # a rollout segment, as the episode
+    app = App(ServeConfig(port=0, train=config, clip_width=64, clip_height=64), launcher=FakeLauncher())
+    app.start()
+    page = None
+    try:
+        page = open_tab(browser, app.url, "Kay")
+        answer(page, button="Left is better")  # the budget's only label
+        area = page.locator('[data-dock-region="left"]')
+        area.get_by_text("What your labels did").wait_for(timeout=10_000)
+        area.locator(".rune-eval").wait_for(timeout=20_000)  # the robot now, beside what the labels did
+        page.wait_for_timeout(500)
+        page.screenshot(path=str(tmp_path / "budget-spent.png"))
+        text = area.inner_text()
+        assert "The run has all its 1 labels: thank you for labelling!" in text
+        assert "with 1 labels in all (1 from this tab)" in text
+        assert "succeeded in 0%, 50%, 100% of its episodes" in text
+        assert "What the robot does now" in text and "Nothing was chosen" not in text
+        for name in ("Left is better", "Right is better", "Equally good", "Can't tell", "Undo last label"):
+            assert not page.get_by_role("button", name=name, exact=True).is_visible()  # hidden, not grey
+        assert not page.get_by_role("button", name="Continue labelling", exact=True).is_visible()
+        with Store.open(app.active.run_dir) as store:
+            assert [store.get_query(i).status for i in (2, 3)] == ["pending", "pending"]  # none kept
     finally:
         if page is not None:
             page.context.close()

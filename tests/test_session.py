@@ -346,7 +346,45 @@ def test_the_idle_text_follows_the_trainer(run: ActiveRun) -> None:
     tab.tick(RunSnapshot(run.run_id, exists=True, status="running", phase="learning", next_pairs="Soon."))
     assert shown(tab.start("ada")).notice == "Nothing to label right now: the trainer is learning. Soon."
     done = shown(tab.tick(RunSnapshot(run.run_id, exists=True, status="finished")))
-    assert done.notice == "The run is finished: thank you for labelling!"
+    assert done.ended and not done.away and done.query is None and not done.answerable
+    assert done.notice == "The run is finished: thank you for labelling! Here is what the labels did."
+
+
+def spent(run: ActiveRun, budget: int = 2) -> RunSnapshot:
+    """The monitor's snapshot of `run` once its label budget is spent, the trainer going on."""
+    return RunSnapshot(
+        run.run_id, exists=True, status="running", phase="learning", labels_used=budget, budget=budget
+    )
+
+
+def test_a_spent_budget_is_the_end_of_labelling_never_an_idle_lease(run: ActiveRun) -> None:
+    clock = Clock()
+    tab = session(run, "tab-1", clock)
+    pair = held(tab.start("ada"))
+    clock.advance(LOOK)
+    tab.choose("left")  # the next pair is on screen when the budget is spent elsewhere
+    clock.advance(LEASE * 2)  # and the person, who did nothing wrong, has gone to watch the curves
+    end = shown(tab.tick(spent(run)))
+    assert end.ended and not end.away and not tab.away and end.query is None and not end.answerable
+    assert end.notice is not None and end.notice.startswith("The run has all its 2 labels: thank you")
+    assert "Nothing was chosen" not in end.notice
+    assert [run.store.get_query(i).status for i in (1, 2, 3)].count("leased") == 0  # its pair went back
+    assert tab.ended and tab.current is None and tab.labelled == 1
+    assert tab.clip_ready(pair) is None and tab.undo() is None and tab.resume() is None
+    assert tab.choose("right") is None
+    assert shown(tab.tick(spent(run))).ended  # and stays so, tick after tick
+    assert [run.store.get_query(i).status for i in (1, 2, 3)].count("leased") == 0
+
+
+def test_a_tab_sent_away_shows_the_end_once_the_budget_is_spent(run: ActiveRun) -> None:
+    clock = Clock()
+    tab = session(run, "tab-1", clock)
+    tab.start("ada")
+    clock.advance(LEASE)
+    assert shown(tab.tick(waiting(run))).away
+    end = shown(tab.tick(spent(run)))
+    assert end.ended and not end.away and not tab.away
+    assert run.store.get_query(1).status == "pending"
 
 
 def test_a_screen_shows_a_clip_or_a_notice() -> None:
@@ -354,6 +392,8 @@ def test_a_screen_shows_a_clip_or_a_notice() -> None:
         Screen(None, None, None, answerable=False, away=False)
     with pytest.raises(ValueError, match="belongs to a pair"):
         Screen(None, b"clip", None, answerable=False, away=False)
+    with pytest.raises(ValueError, match="no pair to show"):
+        Screen(None, None, "Done.", answerable=False, away=True, ended=True)
 
 
 def test_the_session_imports_no_viser() -> None:
