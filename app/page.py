@@ -8,7 +8,8 @@ its first camera message. So the canvas stays where viser puts it and keeps draw
 labelling panel is widened over it (the docked panels lie above the canvas), up to the side panel;
 the notice is closed as soon as it shows. viser also leaves its icon buttons and progress bars
 unnamed and draws small text in shades below WCAG AA's contrast: the script names them and darkens
-those shades (axe-core checks the page in tests/test_browser.py). None of it depends on the run:
+those shades (axe-core checks the page in tests/test_browser.py). When the server is gone, viser
+only greys the page: the script says so over it. None of it depends on the run:
 the script is static.
 """
 
@@ -74,6 +75,23 @@ PROGRESS_NAME = "Labels given, of the run's budget"
 SOFTWARE_GL_NOTICE = "Software WebGL rendering detected"
 """The title of viser's notice about software WebGL, which this app has no use for."""
 
+CONNECTED_ICON = "tabler-icon-cloud-check"
+"""The icon viser shows in its title bar while the page is connected; it shows loading dots instead
+while it tries to reconnect."""
+
+SERVER_GONE = (
+    "The labelling server is not answering, so nothing you choose now can be saved. Every label"
+    " given so far is saved. Once the server runs again, open the labelling address it gives."
+)
+"""What the page says, over everything, while its server is gone (viser only greys the page and
+tries to reconnect; a new launch has new tokens, so the old address is refused)."""
+
+GONE_CSS = (
+    "position:fixed;top:64px;left:50%;transform:translateX(-50%);z-index:10000;max-width:640px;"
+    "padding:12px 18px;border-radius:6px;background:#c92a2a;color:#fff;font-size:1.05em;"
+    "box-shadow:0 2px 8px rgba(0,0,0,.3)"
+)
+
 PAGE_JS = f"""
 (() => {{
   if (document.getElementById("rune-layout")) return;
@@ -98,6 +116,19 @@ PAGE_JS = f"""
     for (const bar of document.querySelectorAll("[role=progressbar]:not([aria-label])")) {{
       bar.setAttribute("aria-label", {json.dumps(PROGRESS_NAME)});
     }}
+    // The server gone: say so, where viser only greys the page; gone again once it is back.
+    const online = document.querySelector({json.dumps("." + CONNECTED_ICON)}) !== null;
+    const gone = document.getElementById("rune-gone");
+    if (!online && !gone) {{
+      const banner = document.createElement("div");
+      banner.id = "rune-gone";
+      banner.setAttribute("role", "alert");
+      banner.style.cssText = {json.dumps(GONE_CSS)};
+      banner.textContent = {json.dumps(SERVER_GONE)};
+      document.body.appendChild(banner);
+    }} else if (online && gone) {{
+      gone.remove();
+    }}
     // A scrolling panel takes the focus, so that the keyboard can scroll it.
     for (const area of document.querySelectorAll(".mantine-ScrollArea-viewport:not([tabindex])")) {{
       area.tabIndex = 0;
@@ -108,7 +139,8 @@ PAGE_JS = f"""
 }})();
 """
 """Adds `LAYOUT_CSS` and `READABLE_CSS` to the page once; as the page changes, closes the
-software-WebGL notice and names what viser leaves unnamed (`ICON_NAMES`, `PROGRESS_NAME`)."""
+software-WebGL notice, names what viser leaves unnamed (`ICON_NAMES`, `PROGRESS_NAME`) and says
+`SERVER_GONE` while viser has lost the server (its `CONNECTED_ICON` gone)."""
 
 
 def run_page_script(client: viser.ClientHandle, source: str) -> None:

@@ -444,6 +444,25 @@ def test_a_spent_budget_shows_what_the_labels_did_in_place_of_the_pair(browser: 
         app.stop()
 
 
+def test_a_page_whose_server_is_gone_says_so(browser: Any, tmp_path: Path) -> None:
+    config = make_run(tmp_path / "runs" / "gone", rollout_segments(steps=30), queries=2)
+    app = App(ServeConfig(port=0, train=config, clip_width=64, clip_height=64), launcher=FakeLauncher())
+    app.start()
+    page = None
+    try:
+        page = open_tab(browser, app.url, "Lee")
+        assert page.locator("#rune-gone").count() == 0
+        app.stop()
+        page.get_by_role("alert").filter(has_text="The labelling server is not answering").wait_for(
+            timeout=10_000
+        )
+        page.screenshot(path=str(tmp_path / "server-gone.png"))
+    finally:
+        if page is not None:
+            page.context.close()
+        app.stop()
+
+
 def test_the_labels_download_as_jsonl(ada: Any, served: tuple[App, FakeLauncher]) -> None:
     ada.get_by_role("tab", name="Run").click()
     with ada.expect_download(timeout=30_000) as download:
