@@ -21,8 +21,9 @@ from store_writer import seed_queries
 from app.messages import ProblemLog
 from app.runs import ActiveRun
 from app.session import REPEAT_GUARD_SECONDS, LabellingSession, Screen, Update
-from app.stats import RunSnapshot
+from app.stats import RunSnapshot, next_pairs_text
 from rune.config import TeacherConfig, TrainConfig
+from rune.schedule import Schedule
 from rune.store import Store, store_path
 
 LEASE = 300.0
@@ -348,6 +349,43 @@ def test_the_idle_text_follows_the_trainer(run: ActiveRun) -> None:
     done = shown(tab.tick(RunSnapshot(run.run_id, exists=True, status="finished")))
     assert done.ended and not done.away and done.query is None and not done.answerable
     assert done.notice == "The run is finished: thank you for labelling! Here is what the labels did."
+
+
+def test_each_state_without_a_pair_says_what_is_true(tmp_path: Path) -> None:
+    run = open_run(tmp_path / "run", queries=0)
+    schedule = Schedule(
+        first_session=5000, interval=2500, steps=30_000, budget=200, session_size=50, kind="continuous",
+        first_query=1000, queue_min=4, queue_max=10, spend_by=0.5,
+    )  # fmt: skip
+    clock = Clock()
+    tab = session(run, "tab-1", clock)
+
+    def screen(env_step: int, labels_used: int, status: str = "running", rate: float | None = 35.0) -> Screen:
+        later = next_pairs_text(schedule, env_step, None, labels_used, rate)
+        snapshot = RunSnapshot(
+            run.run_id, exists=True, status=status, phase="learning", env_step=env_step,
+            labels_used=labels_used, budget=200, schedule=schedule, next_pairs=later,
+        )  # fmt: skip
+        return shown(tab.tick(snapshot))
+
+    assert shown(tab.start("ada")).notice == "Waiting for the trainer to start the run…"
+    first = screen(400, 0, rate=None)
+    assert first.notice == (
+        "Nothing to label right now: the trainer is learning. The first pairs come once the random seed"
+        " steps are done."
+    )
+    paced = screen(8000, 105)
+    assert paced.notice is not None and paced.notice.endswith(
+        "the next pair comes after about 74 more environment steps (about 1 s)."
+    )
+    clock.advance(LEASE * 2)  # waiting for the pace is not being away
+    failed = screen(8000, 105, status="failed")
+    assert failed.notice == (
+        "The trainer has stopped; the operator can resume it (Run tab). Your labels are saved."
+    )
+    for each in (first, paced, failed):
+        assert each.query is None and not (each.answerable or each.away or each.ended)
+    run.store.close()
 
 
 def spent(run: ActiveRun, budget: int = 2) -> RunSnapshot:
