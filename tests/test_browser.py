@@ -411,7 +411,7 @@ def test_a_forgotten_tab_gives_its_pair_back_within_the_lease_time(browser: Any,
         app.stop()
 
 
-def test_a_spent_budget_shows_what_the_labels_did_in_place_of_the_pair(browser: Any, tmp_path: Path) -> None:
+def test_a_spent_budget_and_a_finished_run_show_what_the_labels_did(browser: Any, tmp_path: Path) -> None:
     config = make_run(tmp_path / "runs" / "spent", rollout_segments(steps=30), queries=3, feedback=1)
     with Store.open(config.resolved_run_dir()) as store:
         for step, success in [(2000, 0.0), (4000, 0.5), (6000, 1.0)]:
@@ -438,6 +438,11 @@ def test_a_spent_budget_shows_what_the_labels_did_in_place_of_the_pair(browser: 
         assert not page.get_by_role("button", name="Continue labelling", exact=True).is_visible()
         with Store.open(app.active.run_dir) as store:
             assert [store.get_query(i).status for i in (2, 3)] == ["pending", "pending"]  # none kept
+            store.set_run_status("spent", "finished")
+        area.get_by_text("The run is finished: thank you for labelling!").wait_for(timeout=10_000)
+        assert "The run has finished at environment step 6,000" in area.inner_text()
+        page.screenshot(path=str(tmp_path / "run-finished.png"))
+        assert serious_violations(page) == []
     finally:
         if page is not None:
             page.context.close()
