@@ -71,23 +71,26 @@ def make_model(algo: str, env: gym.Env, seed: int) -> Any:  # type: ignore[type-
     return CrossQ("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
 
 
-def run(algo: str, task: str, seed: int, steps: int, out: Path) -> None:
+def finished(run_dir: Path, steps: int) -> bool:
+    """Whether the run in `run_dir` logged its evaluation at `steps`."""
+    path = run_dir / "metrics.csv"
+    return path.exists() and f"\n{steps},{metrics.EVAL_SUCCESS}," in path.read_text()
+
+
+def learn_and_evaluate(model: Any, task: str, seed: int, steps: int, run_dir: Path) -> None:
+    """Train `model` for `steps`, evaluating every `EVAL_EVERY` steps and at the end into
+    `run_dir`/metrics.csv (started afresh)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
-    run_dir = out / algo / task / f"s{seed}"
-    path = run_dir / "metrics.csv"
-    if path.exists() and f"\n{steps},{metrics.EVAL_SUCCESS}," in path.read_text():
-        print(f"{run_dir}: finished")
-        return
     run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / "metrics.csv"
     path.write_text("step,name,value\n")
     eval_env = MetaWorldEnv(task, seed + 10_000, 500, "paper")
-    model = make_model(algo, MetaWorldGym(task, seed), seed)
     start = time.perf_counter()
 
     class Evaluations(BaseCallback):
         def _on_step(self) -> bool:
-            if self.num_timesteps % EVAL_EVERY == 0:
+            if self.num_timesteps % EVAL_EVERY == 0 or self.num_timesteps == steps:
                 success, mean_return = evaluate(self.model, eval_env)
                 rows = {metrics.EVAL_SUCCESS: success, metrics.EVAL_RETURN: mean_return}
                 rows[metrics.SECONDS] = time.perf_counter() - start
@@ -97,6 +100,14 @@ def run(algo: str, task: str, seed: int, steps: int, out: Path) -> None:
             return True
 
     model.learn(total_timesteps=steps, callback=Evaluations())
+
+
+def run(algo: str, task: str, seed: int, steps: int, out: Path) -> None:
+    run_dir = out / algo / task / f"s{seed}"
+    if finished(run_dir, steps):
+        print(f"{run_dir}: finished")
+        return
+    learn_and_evaluate(make_model(algo, MetaWorldGym(task, seed), seed), task, seed, steps, run_dir)
 
 
 def main() -> None:

@@ -21,16 +21,14 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from learner_peers import EVAL_EVERY, MetaWorldGym, evaluate
+from learner_peers import MetaWorldGym, finished, learn_and_evaluate
 
 from rune import metrics
-from rune.envs import MetaWorldEnv
 from rune.offline import FitRewardConfig, fit_reward_main, read_reward
 from rune.wrappers import LearnedReward
 
@@ -54,34 +52,16 @@ def fitted_reward(labels: Path, task: str, seed: int, out: Path) -> Path:
 def run(arm: str, task: str, seed: int, steps: int, out: Path, reward: Path) -> None:
     """One arm and seed, evaluated every `EVAL_EVERY` steps into its metrics.csv."""
     from stable_baselines3 import SAC
-    from stable_baselines3.common.callbacks import BaseCallback
 
     run_dir = out / arm / task / f"s{seed}"
-    path = run_dir / "metrics.csv"
-    if path.exists() and f"\n{steps},{metrics.EVAL_SUCCESS}," in path.read_text():
+    if finished(run_dir, steps):
         print(f"{run_dir}: finished")
         return
-    run_dir.mkdir(parents=True, exist_ok=True)
-    path.write_text("step,name,value\n")
     env: Any = MetaWorldGym(task, seed)
     if arm == "learned":
         env = LearnedReward(env, reward)
-    eval_env = MetaWorldEnv(task, seed + 10_000, 500, "paper")
     model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
-    start = time.perf_counter()
-
-    class Evaluations(BaseCallback):
-        def _on_step(self) -> bool:
-            if self.num_timesteps % EVAL_EVERY == 0 or self.num_timesteps == steps:
-                success, mean_return = evaluate(self.model, eval_env)
-                rows = {metrics.EVAL_SUCCESS: success, metrics.EVAL_RETURN: mean_return}
-                rows[metrics.SECONDS] = time.perf_counter() - start
-                with path.open("a", newline="") as f:
-                    csv.writer(f).writerows([self.num_timesteps, k, v] for k, v in rows.items())
-                print(f"{run_dir} {self.num_timesteps}: success {success:.1f}", flush=True)
-            return True
-
-    model.learn(total_timesteps=steps, callback=Evaluations())
+    learn_and_evaluate(model, task, seed, steps, run_dir)
 
 
 def final(path: Path, name: str) -> float:
