@@ -28,6 +28,7 @@ import multiprocessing
 import os
 import shutil
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -211,15 +212,36 @@ def cell_state(run_dir: Path) -> RunState:
     return RunDir(run_dir).state()
 
 
-def train_cell(config: TrainConfig, labeller_factory: LabellerFactory) -> Outcome:
-    """Train one cell to the end in this process (the function workers run)."""
-    from rune.train import run_training
+ORPHAN_POLL_SECONDS = 1.0
+"""How often a local worker checks that the `rune experiment` that started it is still there."""
 
-    start = time.monotonic()
+
+def train_cell(config: TrainConfig, labeller_factory: LabellerFactory) -> Outcome:
+    """Train one cell to the end in this process (the function workers run).
+
+    A worker outlives its parent when that is killed (a signal reaches the parent alone), and would
+    train on unseen, holding its run's lock. So it watches its parent, and once that is gone it
+    checkpoints between two steps and stops: the cell resumes when the grid is run again.
+    """
+    from rune.train import Stopped, StopSignal, run_training
+
+    start, stop = time.monotonic(), StopSignal()
+    parent = os.getppid()
+
+    def watch() -> None:
+        while not stop.wait(ORPHAN_POLL_SECONDS):
+            if os.getppid() != parent:
+                stop.set()
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
     try:
-        run_training(config, labeller_factory)
+        run_training(config, labeller_factory, stop)
+    except Stopped as stopped:
+        return Outcome(f"stopped ({stopped}); it resumes when the grid runs again", time.monotonic() - start)
     except Exception as error:
         return Outcome(one_line(error), time.monotonic() - start)
+    finally:
+        stop.set()
     return Outcome(None, time.monotonic() - start)
 
 

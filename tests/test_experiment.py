@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -223,3 +227,44 @@ def test_a_run_no_ray_node_can_hold_is_refused_rather_than_left_pending() -> Non
         check_fits({"CPU": 4.0, "GPU": 0.0}, [{"CPU": 2.0}])
     with pytest.raises(RayClusterError, match=r"give --base.device cpu$"):
         check_fits({"CPU": 1.0, "GPU": 1.0}, [{"CPU": 2.0}])
+
+
+def test_a_killed_grid_leaves_no_worker_training_and_its_cell_resumes(tmp_path: Path) -> None:
+    # A signal reaches the grid's process alone: its worker must notice, checkpoint and stop
+    # rather than train on, unseen, with the run's lock.
+    grid_args = [
+        "experiment", "--out", str(tmp_path), "--tasks", "reach-v3", "--methods", "pebble", "--feedback",
+        "15", "--seeds", "0", "--workers", "1", "--base.steps", "20000", "--base.seed-steps", "64",
+        "--base.unsup-steps", "136", "--base.session-interval", "100", "--base.session-size", "5",
+        "--base.segment-length", "10", "--base.max-episode-steps", "50", "--base.eval-every", "10000",
+        "--base.eval-episodes", "1", "--base.checkpoint-every", "200", "--base.ensemble-size", "2",
+        "--base.epic-samples", "0", "--base.threads", "1", "--base.sac.hidden", "32",
+        "--base.sac.batch-size", "64",
+    ]  # fmt: skip
+    grid_process = subprocess.Popen(
+        [sys.executable, "-m", "app", *grid_args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    run_dir = tmp_path / "reach-v3" / "pebble-f15-s0"
+    deadline = time.monotonic() + 120
+    while not (run_dir / "checkpoint.pt").exists():
+        assert time.monotonic() < deadline and grid_process.poll() is None, "the cell never checkpointed"
+        time.sleep(0.2)
+    worker = int((run_dir / "trainer.lock").read_text())
+    grid_process.kill()
+    grid_process.wait()
+    deadline = time.monotonic() + 30
+    while _alive(worker):
+        assert time.monotonic() < deadline, "the worker trains on after its grid was killed"
+        time.sleep(0.2)
+    assert cell_state(run_dir) == "resume"
+    with Store.open(run_dir) as store:
+        assert store.runs()[0].status == "paused"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as stat:  # a zombie has exited: it waits only for its reaping
+        return stat.read().split(") ")[-1][0] != "Z"
