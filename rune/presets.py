@@ -1,4 +1,4 @@
-"""Named presets: settings chosen from a run's task and label budget.
+"""Named presets: settings chosen from a run's task and label budget, and named learners.
 
 `--preset paper` sets what the RUNE paper's run scripts (rll-research/rune, `scripts/TASK/BUDGET/`)
 set for the task, from the script of the nearest label budget: steps, the feedback sessions'
@@ -6,6 +6,8 @@ size and interval, pre-training steps and the bonus's decay rate, on the paper's
 (`sessions`). The budget stays the run's own. An option the command line gives a value other than
 its default keeps that value (a note says where it differs from the script). Tasks the paper did
 not run keep the defaults, and a note says so.
+
+`--learner crossq` sets the `--sac.*` options of CrossQ (`LEARNERS`) by the same rule.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import dataclasses
 from collections.abc import Callable
 from typing import Literal
 
-from rune.config import Preset, TrainConfig
+from rune.config import Learner, Preset, TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,14 +116,22 @@ def _paper(config: TrainConfig, defaults: TrainConfig) -> tuple[TrainConfig, lis
             f"--preset paper: the paper ran no {config.task} with --algo {config.algo}, so its settings "
             f"stay as given (it ran {', '.join(ran)})"
         ]
+    return _take(config, defaults, paper_settings(row), "--preset paper", row.script)
+
+
+def _take(
+    config: TrainConfig, defaults: TrainConfig, settings: dict[str, object], option: str, source: str
+) -> tuple[TrainConfig, list[str]]:
+    """`config` with each of `settings` where it left that option at `defaults`; a note for each
+    option given another value than `source` sets."""
     notes = []
-    for name, value in paper_settings(row).items():
+    for name, value in settings.items():
         given = _get(config, name)
         if given == _get(defaults, name):
             config = _replace(config, name, value)
         elif given != value:
             flag = "--" + name.replace("_", "-")
-            notes.append(f"--preset paper: {flag} {given} as given; {row.script} sets {value}")
+            notes.append(f"{option}: {flag} {given} as given; {source} sets {value}")
     return config, notes
 
 
@@ -132,7 +142,31 @@ PRESETS: dict[Preset, Callable[[TrainConfig, TrainConfig], tuple[TrainConfig, li
 """Each preset's rule: (the run's config, the command's defaults) -> (the config, notes to print)."""
 
 
+LEARNERS: dict[Learner, dict[str, object]] = {
+    "paper": {},
+    "crossq": {
+        "sac.critic": "crossq",
+        "sac.batch_size": 256,
+        "sac.critic_lr": 1e-3,
+        "sac.actor_lr": 1e-3,
+        "sac.adam_betas": (0.5, 0.999),
+        "sac.policy_delay": 3,
+    },
+}
+"""Each learner's `--sac.*` settings. `crossq` is sb3-contrib's CrossQ (Bhatt et al. 2024) at its
+learning rates, Adam betas and policy delay, with the paper SAC's 256x3 critics (the paper's are 2048
+units wide and sb3-contrib's 1024), where each of its steps costs about what the paper SAC's does on
+a CPU."""
+
+
 def apply_preset(config: TrainConfig, defaults: TrainConfig | None = None) -> tuple[TrainConfig, list[str]]:
-    """`config` with its `preset`'s settings where it left an option at `defaults` (the command's
-    own defaults: `TrainConfig()` for `rune train`); and a line for each note to print."""
-    return PRESETS[config.preset](config, TrainConfig() if defaults is None else defaults)
+    """`config` with its `preset`'s and its `learner`'s settings where it left an option at
+    `defaults` (the command's own defaults: `TrainConfig()` for `rune train`); and a line for each
+    note to print."""
+    defaults = TrainConfig() if defaults is None else defaults
+    config, notes = PRESETS[config.preset](config, defaults)
+    learner = f"--learner {config.learner}"
+    config, more = _take(
+        config, defaults, LEARNERS[config.learner], learner, f"{learner} (rune.presets.LEARNERS)"
+    )
+    return config, notes + more

@@ -185,3 +185,42 @@ def test_a_run_records_its_preset_and_what_it_ran_on() -> None:
     assert record["versions"]["metaworld"] == "3.1.1" and record["versions"]["mujoco"] == "3.3.0"
     assert {"torch", "numpy", "rune-hitl"} <= set(record["versions"])
     assert config_from_record(record).preset == "paper"  # the extra key is ignored on reading
+
+
+CROSSQ_STUDY_OPTIONS = [
+    "--sac.critic", "crossq", "--sac.batch-size", "256", "--sac.critic-lr", "1e-3",
+    "--sac.actor-lr", "1e-3", "--sac.adam-betas", "0.5", "0.999", "--sac.policy-delay", "3",
+]  # fmt: skip
+"""The crossq arm of the learner study (experiments/learners/README.md), option by option."""
+
+
+def test_the_crossq_learner_is_the_studys_crossq_arm_by_one_name(capsys: pytest.CaptureFixture[str]) -> None:
+    named = with_preset(tyro.cli(TrainConfig, args=["--learner", "crossq"]), TrainConfig())
+    spelled = tyro.cli(TrainConfig, args=CROSSQ_STUDY_OPTIONS)
+    assert named.sac == spelled.sac and named.learner == "crossq"
+    assert capsys.readouterr().err == ""
+    # The paper's learner changes nothing; an option given keeps its value and says so.
+    assert apply_preset(TrainConfig())[0] == TrainConfig()
+    larger = with_preset(
+        tyro.cli(TrainConfig, args=["--learner", "crossq", "--sac.batch-size", "512"]), TrainConfig()
+    )
+    assert (larger.sac.batch_size, larger.sac.critic, larger.sac.policy_delay) == (512, "crossq", 3)
+    assert "--learner crossq: --sac.batch-size 512 as given" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        tyro.cli(TrainConfig, args=["--learner", "crossx"])
+
+
+def test_a_grid_and_a_resumed_run_keep_the_learner_as_stored(tmp_path: Path) -> None:
+    config = ExperimentConfig(
+        out=tmp_path,
+        tasks=("door-close-v3",),
+        methods=("task-reward",),
+        seeds=(0,),
+        base=TrainConfig(learner="crossq"),
+    )
+    (cell,) = grid(config)
+    assert cell_config(config, cell, resume=False).sac == apply_preset(TrainConfig(learner="crossq"))[0].sac
+    stored = config_from_record(new_run_record(apply_preset(TrainConfig(learner="crossq"))[0]))
+    assert stored.learner == "crossq" and stored.sac.critic == "crossq"
+    resumed = dataclasses.replace(stored, resume=True)
+    assert with_preset(resumed, TrainConfig()) == resumed
