@@ -1,13 +1,16 @@
 """Cost per step of the learner study's arms, side by side in one run with the machine's ceiling.
 
-    .venv/bin/python bench/bench_learners.py [--updates 60] [--loop-steps 3000] [--threads 1]
+    .venv/bin/python bench/bench_learners.py [--updates 60] [--loop-steps 3000] [--threads 1] \
+      [--arms paper crossq ...] [--peers sb3-sac sb3-crossq]
 
 Rows per arm (experiments/learners/README.md): one gradient step's milliseconds (all of an
 environment step's updates: two for `cpu-utd2`) on a fixed batch, and the milliseconds per step of
 the real training loop (`run_training`, `--method task-reward` on door-close-v3, after its random
 seed steps, evaluations left out), each beside the paper SAC's measured in the same process, with
 the large-matmul GFLOP/s of the machine at the top. The loop rows are what the study's wall seconds
-are computed from.
+are computed from. The peers' rows (`bench/learner_peers.py`'s models at their libraries'
+defaults) are the milliseconds per step of their own `learn` on the same environment after their
+first 1000 steps; they have no update column.
 """
 
 from __future__ import annotations
@@ -22,17 +25,15 @@ import torch
 from bench_sac import matmul_gflops
 
 from rune.config import TrainConfig
+from rune.presets import apply_preset
 from rune.runtime import retain_freed_memory
 from rune.sac import SAC, Batch, SACConfig
 from rune.train import run_training
 from teachers import labeller_for
 
-CROSSQ = SACConfig(
-    critic="crossq", batch_size=256, critic_lr=1e-3, actor_lr=1e-3, adam_betas=(0.5, 0.999), policy_delay=3
-)
 ARMS = {
     "paper": SACConfig(),
-    "crossq": CROSSQ,
+    "crossq": apply_preset(TrainConfig(learner="crossq"))[0].sac,
     "simba": SACConfig(critic="simba", obs_norm=True, hidden=128, n_hidden_layers=2, batch_size=256),
     "layernorm": SACConfig(critic="layernorm"),
     "cpu-utd2": SACConfig(profile="cpu", updates_per_step=2),
@@ -85,12 +86,24 @@ def loop_ms(config: SACConfig, steps: int, threads: int) -> float:
         return (time.perf_counter() - start - fixed) / steps * 1e3
 
 
+def peer_loop_ms(algo: str, steps: int) -> float:
+    """Milliseconds per step of a peer's `learn` on door-close-v3 after its first 1000 steps."""
+    from learner_peers import MetaWorldGym, make_model
+
+    model = make_model(algo, MetaWorldGym("door-close-v3", 0), 0)
+    model.learn(total_timesteps=1000)
+    start = time.perf_counter()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False)
+    return (time.perf_counter() - start) / steps * 1e3
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=60)
     parser.add_argument("--loop-steps", type=int, default=3000)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--arms", nargs="*", default=list(ARMS))
+    parser.add_argument("--peers", nargs="*", default=[], choices=("sb3-sac", "sb3-crossq"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     retain_freed_memory()
@@ -107,6 +120,9 @@ def main() -> None:
             loop = paper_loop if arm == "paper" else loop_ms(ARMS[arm], args.loop_steps, args.threads)
         row = f"| {arm} | {u:.2f} | {u / paper_update:.2f} | {loop:.2f} | {loop / paper_loop:.2f} |"
         print(row, flush=True)
+    for peer in args.peers:
+        loop = peer_loop_ms(peer, args.loop_steps)
+        print(f"| {peer} | - | - | {loop:.2f} | {loop / paper_loop:.2f} |", flush=True)
 
 
 if __name__ == "__main__":
