@@ -3,7 +3,8 @@ task's own reward (issue 27's benchmark: the learned reward used outside rune).
 
     .venv/bin/rune export runs/door-close-v3-rune-s0 --out door-close.parquet
     .venv/bin/python bench/sb3_learned_reward.py --labels door-close.parquet --seeds 0 1 2 \\
-      [--steps 100000] [--task door-close-v3] [--out experiments/sb3-learned-reward]
+      [--steps 100000] [--task door-close-v3] [--out experiments/sb3-learned-reward] \
+      [--task-runs experiments/learners/screen/sb3-sac]
 
 For each seed, `rune fit-reward`'s defaults (3 members, 10% of the pairs held out) fit a reward to
 the labels with that seed (OUT/rewards/sSEED.safetensors), and two arms train SB3's SAC at its
@@ -12,15 +13,16 @@ adapter of bench/learner_peers.py, one torch thread): `learned` through
 `rune.wrappers.LearnedReward` on that reward, `task` on the environment's reward. Every 2.5k steps
 each evaluates 10 deterministic episodes by the task's success and return on a second environment
 seeded as `rune train`'s evaluation environment is (seed + 10000), into
-OUT/ARM/TASK/sSEED/metrics.csv in the format `rune experiment` writes. The summary gives each arm's
-final success rate and return, mean and std over its seeds. A run that did not finish starts again.
+OUT/ARM/TASK/sSEED/metrics.csv in the format `rune experiment` writes. `--task-runs DIR` reads the
+`task` arm from DIR/TASK/sSEED instead of training it: the learner study's `sb3-sac` peer runs
+(bench/learner_peers.py) are that arm, run the same way. The summary gives each arm's final success
+rate and return in the results protocol (the mean of the last 3 evaluations), mean ± std over its
+seeds. A run that did not finish starts again.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import math
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +30,7 @@ import numpy as np
 import torch
 from learner_peers import MetaWorldGym, finished, learn_and_evaluate
 
-from rune import metrics
+from rune.experiment import FinalResult, read_metrics
 from rune.offline import FitRewardConfig, fit_reward_main, read_reward
 from rune.wrappers import LearnedReward
 
@@ -64,25 +66,27 @@ def run(arm: str, task: str, seed: int, steps: int, out: Path, reward: Path) -> 
     learn_and_evaluate(model, task, seed, steps, run_dir)
 
 
-def final(path: Path, name: str) -> float:
-    """A metric's value at the last step it was logged, NaN if the run never logged it."""
-    if not path.exists():
-        return math.nan
-    rows = [row for row in csv.DictReader(path.open()) if row["name"] == name]
-    return float(rows[-1]["value"]) if rows else math.nan
+def mean_std(values: list[float], digits: int) -> str:
+    """`mean ± sample std` (the value alone for one seed, `-` for none)."""
+    if len(values) < 2:
+        return f"{values[0]:.{digits}f}" if values else "-"
+    return f"{np.mean(values):.{digits}f} ± {np.std(values, ddof=1):.{digits}f}"
 
 
-def summary(out: Path, task: str, seeds: list[int]) -> str:
-    """Each arm's final success rate and return, mean and std over seeds."""
-    lines = ["| arm | seeds | final success | final return |", "| --- | --- | --- | --- |"]
+def summary(out: Path, task: str, seeds: list[int], task_runs: Path) -> str:
+    """Each arm's final success rate and return, mean ± std over its finished seeds."""
+    lines = [
+        "| arm | seeds | final success | final return | final success per seed |",
+        "| --- | ---: | ---: | ---: | --- |",
+    ]
     for arm in ARMS:
-        paths = [out / arm / task / f"s{seed}" / "metrics.csv" for seed in seeds]
-        success = np.array([final(p, metrics.EVAL_SUCCESS) for p in paths])
-        returns = np.array([final(p, metrics.EVAL_RETURN) for p in paths])
-        done = int(np.isfinite(success).sum())
+        folder = task_runs / task if arm == "task" else out / arm / task
+        paths = [folder / f"s{seed}" / "metrics.csv" for seed in seeds]
+        done = [r for p in paths if p.exists() and (r := FinalResult.of(read_metrics(p))) is not None]
+        success = [r.success for r in done]
         lines.append(
-            f"| {arm} | {done} | {np.nanmean(success):.2f} +- {np.nanstd(success):.2f} "
-            f"| {np.nanmean(returns):.0f} +- {np.nanstd(returns):.0f} |"
+            f"| {arm} | {len(done)} | {mean_std(success, 2)} | {mean_std([r.ret for r in done], 0)} | "
+            f"{', '.join(f'{v:.2f}' for v in success)} |"
         )
     return "\n".join(lines)
 
@@ -95,13 +99,17 @@ def main() -> None:
     parser.add_argument("--task", default="door-close-v3")
     parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
     parser.add_argument("--out", type=Path, default=Path("experiments/sb3-learned-reward"))
+    parser.add_argument(
+        "--task-runs", type=Path, help="read the task arm from here (bench/learner_peers.py's sb3-sac)"
+    )
     args = parser.parse_args()
+    arms = [arm for arm in args.arms if not (arm == "task" and args.task_runs)]
     torch.set_num_threads(1)
     for seed in args.seeds:
         reward = fitted_reward(args.labels, args.task, seed, args.out)
-        for arm in args.arms:
+        for arm in arms:
             run(arm, args.task, seed, args.steps, args.out, reward)
-    print(summary(args.out, args.task, args.seeds))
+    print(summary(args.out, args.task, args.seeds, args.task_runs or args.out / "task"))
 
 
 if __name__ == "__main__":
