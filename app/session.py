@@ -43,6 +43,20 @@ REPEAT_GUARD_SECONDS = 0.25
 answer a pair nobody has looked at yet."""
 
 
+TRAINER_STOPPED = (
+    "The trainer has stopped, so no new pairs come until the operator resumes it. Every label you"
+    " gave is saved."
+)
+"""What a tab with nothing to label says while the run has failed (a labeller's tab has no Run tab,
+so it names who can act, not where)."""
+
+PAUSED = (
+    "The operator has paused the training: new pairs come once it goes on. Every label you gave is saved."
+)
+"""What a tab with nothing to label says while the operator holds the trainer (pairs already asked
+are still shown: their labels count when it goes on)."""
+
+
 def after_choice_text(choice: Choice, query: Query) -> str:
     """What the tab says about a pair once it is answered (never before: it would bias the choice)."""
     return (
@@ -439,6 +453,8 @@ class LabellingSession:
         if not snapshot.exists or snapshot.run_id != self._run.run_id:
             return "Waiting for the trainer to start the run…"
         if snapshot.status == "failed":
-            return "The trainer has stopped; the operator can resume it (Run tab). Your labels are saved."
+            return TRAINER_STOPPED
+        if snapshot.status == "paused":
+            return PAUSED
         phase = snapshot.phase or "starting"
         return f"Nothing to label right now: the trainer is {phase}. {snapshot.next_pairs}"

@@ -124,7 +124,11 @@ def _next_continuous(
         pairs = "pair is" if waiting == 1 else "pairs are"
         return f"The last {waiting} {pairs} with other labellers; more come as the trainer goes on."
     if env_step < schedule.first_query:
-        return "The first pairs come once the random seed steps are done."
+        remaining = schedule.first_query - env_step
+        return (
+            "The first pairs come once the random seed steps are done, in about "
+            f"{remaining:,} more environment steps."
+        )
     due = schedule.step_for(labels_used)
     if due is None or due >= schedule.steps:
         return "This run asks for no more pairs: it ends before the next is due."

@@ -372,18 +372,23 @@ def test_each_state_without_a_pair_says_what_is_true(tmp_path: Path) -> None:
     first = screen(400, 0, rate=None)
     assert first.notice == (
         "Nothing to label right now: the trainer is learning. The first pairs come once the random seed"
-        " steps are done."
+        " steps are done, in about 600 more environment steps."
     )
     paced = screen(8000, 105)
     assert paced.notice is not None and paced.notice.endswith(
         "the next pair comes after about 74 more environment steps (about 1 s)."
     )
     clock.advance(LEASE * 2)  # waiting for the pace is not being away
+    paused = screen(8000, 105, status="paused")
+    assert paused.notice == (
+        "The operator has paused the training: new pairs come once it goes on. Every label you gave is saved."
+    )
     failed = screen(8000, 105, status="failed")
     assert failed.notice == (
-        "The trainer has stopped; the operator can resume it (Run tab). Your labels are saved."
+        "The trainer has stopped, so no new pairs come until the operator resumes it. Every label you"
+        " gave is saved."
     )
-    for each in (first, paced, failed):
+    for each in (first, paced, paused, failed):
         assert each.query is None and not (each.answerable or each.away or each.ended)
     run.store.close()
 
