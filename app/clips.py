@@ -416,8 +416,9 @@ def clip_html(query_id: int, clip: bytes, speed: float, nonce: int, alt: str) ->
 
 def eval_clip_html(clip: EvalClip) -> str:
     """The latest evaluation episode as a looping, muted `<video>` (or GIF) with a caption."""
-    media, _ = _media(clip.clip, "rune-eval", "the latest evaluation")
     outcome = "solved the task" if clip.solved else "did not solve the task"
+    alt = f"The robot's latest evaluation episode, at environment step {clip.env_step:,}: it {outcome}."
+    media, _ = _media(clip.clip, "rune-eval", alt)
     note = f"evaluation at step {clip.env_step:,}: {outcome} (shown at {EVAL_STRIDE}x)"
     note_style = f"color:{NOTE_COLOUR};font-size:0.85em;margin-top:2px"
     caption = f'<div style="{note_style}">{html.escape(note)}</div>'
@@ -425,10 +426,11 @@ def eval_clip_html(clip: EvalClip) -> str:
 
 
 def notice_html(text: str, query_id: int | None = None) -> str:
-    """The clip area with a message instead of a clip (rendering, nothing to label, ...)."""
+    """The clip area with a message instead of a clip (rendering, nothing to label, ...), which a
+    screen reader takes as the page's status."""
     data = "" if query_id is None else f' data-query-id="{query_id}"'
     return (
-        f'<div class="rune-notice"{data} style="aspect-ratio:2/1;display:flex;align-items:center;'
-        "justify-content:center;text-align:center;padding:0 2em;border-radius:6px;background:#f1f3f5;"
-        f'color:#495057;font-size:1.05em">{html.escape(text)}</div>'
+        f'<div class="rune-notice" role="status"{data} style="aspect-ratio:2/1;display:flex;'
+        "align-items:center;justify-content:center;text-align:center;padding:0 2em;border-radius:6px;"
+        f'background:#f1f3f5;color:#495057;font-size:1.05em">{html.escape(text)}</div>'
     )

@@ -19,7 +19,7 @@ import viser
 
 from app.clips import SPEEDS, EvalClip, clip_html, eval_clip_html, notice_html
 from app.messages import plain
-from app.panels import outcome_text
+from app.panels import outcome_text, success_data, success_plot
 from app.runs import ActiveRun, instruction
 from app.session import LabellingSession, Screen, Update
 from app.session import after_choice_text as after_choice_text
@@ -36,11 +36,19 @@ CHOICES: tuple[tuple[Choice, str, Literal["1", "2", "3", "4"]], ...] = (
 
 UNDO_LABEL = "Undo last label"
 
-ROBOT_WIDTH = 560
+ROBOT_WIDTH = 360
 """The widest the labelling area shows the robot's latest evaluation episode, in pixels: it sits
-under what the labels did, which should stay in view."""
+under what the labels did and their success curve, which should stay in view."""
+
+CURVE_ASPECT = 3.5
+"""Width to height of the success curve under what the labels did: flatter than the Progress tab's,
+as it spans the labelling area."""
 
 CONTINUE_LABEL = "Continue labelling"
+
+RUN_HELD = {"paused": "training paused by the operator", "failed": "the trainer has stopped"}
+"""What the status line adds while the run is held: the pairs already asked can still be labelled,
+but no new ones come."""
 
 NAME_KEY = "rune-annotator"
 """localStorage key that remembers the name typed in this browser."""
@@ -116,6 +124,8 @@ class LabellingView:
         self._status = gui.add_markdown("")
         self._clip = gui.add_html(notice_html("Type your name below and press Start labelling."))
         self._outcome = gui.add_markdown("", visible=False)
+        self._curve = success_plot(gui, CURVE_ASPECT, visible=False)
+        self._curve_points = 0
         self._robot_title = gui.add_markdown("**What the robot does now**", visible=False)
         self._robot_clip = gui.add_html("", visible=False)
         self._name = gui.add_text("Your name", "", hint="Recorded with every label you give")
@@ -251,15 +261,22 @@ class LabellingView:
         self._clip.visible = not ended
         self._outcome.visible = ended
         self._robot_title.visible = self._robot_clip.visible = ended and self._robot_shown is not None
+        self._curve.visible = ended and self._curve_points > 0
         started = self.session.annotator is not None
         for button in (*self._choices, self._playback, self._undo):
             button.visible = started and not ended
         self._continue.visible = False
 
     def _draw_outcome(self, notice: str) -> None:
-        """The Progress tab's account of the labels, and its clip of the robot, in the labelling area."""
+        """The Progress tab's account of the labels, its success curve and its clip of the robot, in
+        the labelling area (the curve and the clip sent again only when they change)."""
         outcome = outcome_text(self._snapshot, self.session.labelled)
         self._outcome.content = f"**{notice}**\n\n{outcome}" if outcome else f"**{notice}**"
+        success = self._snapshot.success
+        if len(success) and len(success) != self._curve_points:
+            self._curve_points = len(success)
+            self._curve.data = success_data(success)
+            self._curve.visible = True
         robot = self._robot
         if robot is not None and robot.segment_id != self._robot_shown:
             self._robot_shown = robot.segment_id
@@ -282,4 +299,6 @@ class LabellingView:
             parts.append(f"{plain(session.annotator)}: {session.labelled} labels")
         if same_run:
             parts.append(f"run: {snapshot.labels_used} of {snapshot.budget} labels")
+        if same_run and snapshot.status in RUN_HELD:
+            parts.append(RUN_HELD[snapshot.status])
         return " · ".join(parts)

@@ -18,30 +18,74 @@ from rune.store import StoreError
 if TYPE_CHECKING:
     from app.server import App, TrainerStatus
 
-PLOT_ASPECT = 2.0
+PLOT_ASPECT = 1.6
+"""Width to height of a curve in the side panel: tall enough for its y axis's label, with the unit."""
+
+AXIS_FONT = "12px system-ui, sans-serif"
+"""The axes' labels in the size of their values (uPlot's default is 14 px bold, which the long
+labels with units cannot fit)."""
+
+PLOT_PADDING = (16, 28, 4, 4)
+"""Pixels around a plot (top, right, bottom, left): room for the y axis's top value and the x
+axis's last, which uPlot's default cuts in half."""
+
+STEP_AXIS = "environment steps"
+"""The x axis of every curve: the run's progress, in the unit its budget and schedule are counted in."""
+
+SECOND_SERIES_DASH = (6.0, 4.0)
+"""A plot's second series is dashed (dash, gap in pixels): told from the first by its line, not
+only by its colour."""
 
 
 def _plot(
     gui: viser.GuiApi,
     title: str,
+    axis: str,
     label: str,
     color: str,
     y_range: tuple[float, float] | None,
     more: tuple[tuple[str, str], ...] = (),
+    aspect: float = PLOT_ASPECT,
+    visible: bool = True,
 ) -> viser.GuiUplotHandle:
-    """A plot of one series against env steps, and of each (label, colour) in `more` beside it."""
+    """A plot of one series against env steps, its y axis labelled `axis` (with the unit), and of
+    each (label, colour) in `more` beside it, dashed."""
     y_scale: viser.uplot.Scale = {"auto": True} if y_range is None else {"range": y_range}
-    lines = [
-        viser.uplot.Series(label=name, stroke=stroke, width=2) for name, stroke in ((label, color), *more)
+    lines = [viser.uplot.Series(label=label, stroke=color, width=2)]
+    lines += [
+        viser.uplot.Series(label=name, stroke=stroke, width=2, dash=SECOND_SERIES_DASH)
+        for name, stroke in more
     ]
     # uPlot draws nothing after an update if it was created without points: start with a gap.
     return gui.add_uplot(
         (np.zeros(1), *[np.full(1, np.nan)] * len(lines)),
-        (viser.uplot.Series(label="env step"), *lines),
+        (viser.uplot.Series(label="environment step"), *lines),
         title=title,
         scales={"x": {"time": False}, "y": y_scale},
-        aspect=PLOT_ASPECT,
+        axes=(
+            viser.uplot.Axis(label=STEP_AXIS, labelFont=AXIS_FONT, labelSize=20),
+            viser.uplot.Axis(label=axis, labelFont=AXIS_FONT, labelSize=20),
+        ),
+        aspect=aspect,
+        padding=PLOT_PADDING,
+        visible=visible,
     )
+
+
+def success_plot(
+    gui: viser.GuiApi, aspect: float = PLOT_ASPECT, visible: bool = True
+) -> viser.GuiUplotHandle:
+    """The evaluation success rate against env steps, in percent: the Progress tab's first curve,
+    and the labelling area's once no more labels are asked."""
+    return _plot(
+        gui, "Success rate (evaluation)", "episodes solved (%)", "success", "#2f9e44", (0.0, 100.0),
+        aspect=aspect, visible=visible,
+    )  # fmt: skip
+
+
+def success_data(curve: Curve) -> tuple[np.ndarray, np.ndarray]:
+    """`success_plot`'s data: env steps and the success rate in percent."""
+    return curve.steps, 100.0 * curve.values
 
 
 def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) -> str:
@@ -130,13 +174,24 @@ class ProgressView:
         self._robot = gui.add_html("", visible=False)
         self._robot_shown: int | None = None
         self._plots = {
-            "success": _plot(gui, "Success rate (evaluation)", "success", "#2f9e44", (0.0, 1.0)),
-            "returns": _plot(gui, "Return (evaluation)", "return", "#1971c2", None),
+            "success": success_plot(gui),
+            "returns": _plot(gui, "Return (evaluation)", "return per episode", "return", "#1971c2", None),
             "reward_accuracy": _plot(
-                gui, "Reward model accuracy", "trained on", "#e8590c", (0.0, 1.0), (("unseen", "#6741d9"),)
+                gui,
+                "Reward model accuracy",
+                "labels predicted (%)",
+                "trained on",
+                "#e8590c",
+                (0.0, 100.0),
+                (("unseen", "#6741d9"),),
             ),
         }
         self._lengths = dict.fromkeys(self._plots, 0)
+
+    @property
+    def plots(self) -> tuple[viser.GuiUplotHandle, ...]:
+        """The learning curves, in the order shown."""
+        return tuple(self._plots.values())
 
     def render(
         self, snapshot: RunSnapshot, annotator: str | None, labelled: int, robot: EvalClip | None = None
@@ -161,7 +216,10 @@ class ProgressView:
             if len(curve) and len(curve) != self._lengths[name]:
                 self._lengths[name] = len(curve)
                 if name == "reward_accuracy":  # with the accuracy on labels not yet trained on
-                    plot.data = (curve.steps, curve.values, snapshot.reward_prequential.at(curve.steps))
+                    unseen = snapshot.reward_prequential.at(curve.steps)
+                    plot.data = (curve.steps, 100.0 * curve.values, 100.0 * unseen)
+                elif name == "success":
+                    plot.data = success_data(curve)
                 else:
                     plot.data = (curve.steps, curve.values)
 
