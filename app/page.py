@@ -28,7 +28,15 @@ NARROW, SIDE_BELOW = 800, 280
 across the whole width, `SIDE_BELOW` px tall (or half the window, if that is taller): side by
 side, the pair would be too small to judge. Each panel scrolls on its own."""
 
+PAIR_MIN, PAIR_RESERVE = 820, 380
+"""The pair is as wide as the labelling panel, but no taller than the window less `PAIR_RESERVE` px
+(the title and status above it, the choices, playback and undo below): the choices stay in view
+without scrolling in a tall window too (at 1920x1080, 1,400 px instead of 1,500). It never
+shrinks under `PAIR_MIN` px for that: 400 px a segment and their separator come first."""
+
 _TOP = f"max(50%, calc(100% - {SIDE_BELOW}px))"
+
+_PAIR = f"min(100%, max({PAIR_MIN}px, calc((100vh - {PAIR_RESERVE}px) * 2)))"
 
 _SIDE = f"clamp({SIDE_MIN}px, calc(100% - {SIDE_GAP}px), {SIDE_MAX}px)"
 
@@ -37,6 +45,7 @@ LAYOUT_CSS = f"""
 [data-dock-region="left"] {{ width: calc(100% - {_SIDE}) !important; }}
 [data-dock-region] > div:nth-child(2) > div {{ width: 100% !important; }}
 [data-dock-region] > div:nth-child(3) {{ display: none; }}
+.rune-pair, .rune-notice {{ width: {_PAIR}; margin: 0 auto; }}
 @media (max-width: {NARROW}px) {{
   [data-dock-region="left"] {{ width: 100% !important; bottom: auto !important; height: {_TOP}; }}
   [data-dock-region="right"] {{ width: 100% !important; top: {_TOP} !important; }}
@@ -45,7 +54,8 @@ LAYOUT_CSS = f"""
 """The labelling panel (docked left) takes the width the side panel (docked right) leaves, over the
 canvas, and each panel fills its region; `!important` because viser sets these widths inline, from
 the server's `set_width`. The regions' resize handles go: the widths follow the window instead.
-A narrow window stacks the two (`NARROW`)."""
+The pair (or the notice in its place) keeps the choices in view (`PAIR_RESERVE`). A narrow window
+stacks the two panels (`NARROW`)."""
 
 READABLE_CSS = """
 html:root[data-mantine-color-scheme] {
@@ -61,6 +71,14 @@ html:root[data-mantine-color-scheme] {
 """
 """Mantine's shades for the colours the app's widgets use, one or two darker: at least 4.5:1 against
 white for small text (WCAG AA), where Mantine's defaults give 3.3 to 4.2."""
+
+FOCUS_CSS = """
+:focus-visible { outline: 3px solid #212529 !important; outline-offset: 2px !important; }
+.mantine-ScrollArea-viewport:focus-visible { outline-offset: -3px !important; }
+"""
+"""The keyboard's focus as a 3 px near-black ring around the control, on every control: Mantine's
+own ring is the buttons' blue on blue buttons, which the eye barely finds. A scrolling panel's ring
+is drawn inside it, where its edges would clip one outside."""
 
 ICON_NAMES = {
     "list-search": "Commands",
@@ -97,7 +115,7 @@ PAGE_JS = f"""
   if (document.getElementById("rune-layout")) return;
   const style = document.createElement("style");
   style.id = "rune-layout";
-  style.textContent = {json.dumps(LAYOUT_CSS + READABLE_CSS)};
+  style.textContent = {json.dumps(LAYOUT_CSS + READABLE_CSS + FOCUS_CSS)};
   document.head.appendChild(style);
   const icons = {json.dumps(ICON_NAMES)};
   const fix = () => {{
@@ -138,7 +156,7 @@ PAGE_JS = f"""
   new MutationObserver(fix).observe(document.body, {{ childList: true, subtree: true }});
 }})();
 """
-"""Adds `LAYOUT_CSS` and `READABLE_CSS` to the page once; as the page changes, closes the
+"""Adds `LAYOUT_CSS`, `READABLE_CSS` and `FOCUS_CSS` to the page once; as the page changes, closes the
 software-WebGL notice, names what viser leaves unnamed (`ICON_NAMES`, `PROGRESS_NAME`) and says
 `SERVER_GONE` while viser has lost the server (its `CONNECTED_ICON` gone)."""
 
