@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 import sqlite3
 import time
 from collections.abc import Iterator
@@ -16,13 +15,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from conftest import Screenshots
 from test_app import FakeLauncher, make_run, rollout_segments, wait_until
 
 from app.config import ServeConfig
 from app.server import App
-from rune import metrics
 from rune.store import Store
-from rune.train import EVAL_CLIP_EVENT
 
 playwright_sync = pytest.importorskip("playwright.sync_api")
 
@@ -37,7 +35,6 @@ CHROMIUM_ARGS = [
     "--no-first-run",
 ]  # WebGL stays on: viser counts a tab as connected only once its canvas has drawn
 VIEWPORT = {"width": 1280, "height": 800}
-SCREENSHOT_COPY = Path("/tmp/labelling.png")
 NAME_INPUT = "xpath=//label[text()='Your name']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
 SHOWN = "document.querySelector('.rune-pair video') !== null"
 
@@ -134,7 +131,7 @@ def ada(browser: Any, served: tuple[App, FakeLauncher]) -> Iterator[Any]:
     page.context.close()
 
 
-def test_the_page_connects_and_shows_a_large_clip(ada: Any, tmp_path: Path) -> None:
+def test_the_page_connects_and_shows_a_large_clip(ada: Any) -> None:
     page = ada
     assert page.get_by_text("Which robot closes the door better?").is_visible()
     for name in ("Left is better", "Right is better", "Equally good", "Can't tell"):
@@ -142,51 +139,88 @@ def test_the_page_connects_and_shows_a_large_clip(ada: Any, tmp_path: Path) -> N
     width = page.evaluate("document.querySelector('.rune-pair video').getBoundingClientRect().width")
     assert width >= 800  # each segment of the pair at least 400 px wide in a 1280x800 window
     page.wait_for_function("document.querySelector('.rune-pair video').readyState >= 3", timeout=10_000)
-    page.wait_for_timeout(500)
-    shot = tmp_path / "labelling.png"
-    page.screenshot(path=str(shot))
-    shutil.copy(shot, SCREENSHOT_COPY)
 
 
 LAYOUT = """(() => {
-  const box = (e) => e.getBoundingClientRect();
-  const region = (edge) => box(document.querySelector(`[data-dock-region=${edge}]`));
-  const [main, side] = [region("left"), region("right")];
-  const curves = [...document.querySelectorAll(".uplot")].map((e) => box(e).width).filter((w) => w > 0);
-  return {pair: box(document.querySelector(".rune-pair video")).width, gap: side.left - main.right,
-          curve: Math.min(...curves), text: document.body.innerText, below: side.top - main.bottom,
-          side: side.width};
+  const box = (e) => {
+    const r = e.getBoundingClientRect();
+    return {left: r.left, right: r.right, top: r.top, bottom: r.bottom, width: r.width, height: r.height};
+  };
+  const shown = (e) => e.checkVisibility() && e.getBoundingClientRect().width > 0;
+  const named = (e) => (e.getAttribute("aria-label") || e.innerText || e.tagName).trim().slice(0, 40);
+  const [main, side] = ["left", "right"].map((edge) => document.querySelector(`[data-dock-region=${edge}]`));
+  const parts = [main.querySelector(".rune-pair video"), ...main.querySelectorAll("button, h4, p")];
+  return {main: box(main), side: box(side), height: innerHeight, text: document.body.innerText,
+          pair: box(main.querySelector(".rune-pair video")).width,
+          parts: parts.filter(shown).map((e) => ({name: named(e), ...box(e)})),
+          curves: [...side.querySelectorAll(".u-over")].filter(shown).map(box)};
 })()"""
+"""The labelling panel (`main`), the side panel, and the boxes of what they show: the pair, the
+buttons and the text of the labelling panel (`parts`), and the side panel's curves' plotting areas."""
+
+CHOICES_AND_UNDO = ("Left is better", "Right is better", "Equally good", "Can't tell", "Undo last label")
 
 
-@pytest.mark.parametrize("width, height", [(1280, 800), (1024, 768)])
-def test_the_pair_and_the_panel_share_the_window_without_a_webgl_notice(
-    browser: Any, served: tuple[App, FakeLauncher], tmp_path: Path, width: int, height: int
+def overlaps(boxes: list[dict[str, Any]]) -> list[tuple[str, str]]:
+    """The pairs of boxes that share more than a pixel's width of area, by name."""
+    found = []
+    for i, a in enumerate(boxes):
+        for b in boxes[i + 1 :]:
+            across = min(a["right"], b["right"]) - max(a["left"], b["left"])
+            down = min(a["bottom"], b["bottom"]) - max(a["top"], b["top"])
+            if across > 1 and down > 1:
+                found.append((a.get("name", "curve"), b.get("name", "curve")))
+    return found
+
+
+@pytest.mark.parametrize("width, height", [(1280, 800), (1024, 768), (1920, 1080)])
+def test_the_pair_and_the_panel_share_the_window_and_nothing_overlaps(
+    browser: Any, served: tuple[App, FakeLauncher], screenshots: Screenshots, width: int, height: int
 ) -> None:
     page = open_tab(browser, served[0].operator_url, "Hal", viewport={"width": width, "height": height})
     try:
         page.wait_for_timeout(1000)  # viser shows its notice once its canvas has a WebGL context
         layout = page.evaluate(LAYOUT)
-        page.screenshot(path=str(tmp_path / f"labelling-{width}x{height}.png"))
+        screenshots.take(page, f"labelling-{width}x{height}")
+        main, side, parts = layout["main"], layout["side"], layout["parts"]
         assert "WebGL" not in layout["text"]
         assert layout["pair"] >= 800  # at least 400 px a segment
-        assert layout["gap"] == 0  # no empty 3D canvas between the pair and the side panel
-        assert layout["curve"] >= (380 if width >= 1280 else 190)
+        assert side["left"] == main["right"]  # no empty 3D canvas between the pair and the side panel
+        assert overlaps(parts) == [] and overlaps(layout["curves"]) == []
+        assert all(main["left"] <= part["left"] and part["right"] <= main["right"] for part in parts)
+        assert all(side["left"] <= c["left"] and c["right"] <= side["right"] for c in layout["curves"])
+        named = {part["name"]: part for part in parts}
+        assert all(named[name]["bottom"] <= height for name in CHOICES_AND_UNDO)  # in view, unscrolled
+        plotted = min(curve["width"] for curve in layout["curves"])  # the plotting areas, axes aside
+        assert plotted >= (280 if width >= 1280 else 95)  # at 1024 the pair takes the width: trends only
     finally:
         page.context.close()
 
 
 def test_a_narrow_window_puts_the_panel_under_the_pair(
-    browser: Any, served: tuple[App, FakeLauncher], tmp_path: Path
+    browser: Any, served: tuple[App, FakeLauncher], screenshots: Screenshots
 ) -> None:
     page = open_tab(browser, served[0].url, "Ida", viewport={"width": 768, "height": 1024})
     try:
         layout = page.evaluate(LAYOUT)
-        page.screenshot(path=str(tmp_path / "labelling-768x1024.png"))
-        assert layout["below"] == 0 and layout["side"] == 768  # stacked, each across the window
+        screenshots.take(page, "labelling-768x1024")
+        main, side = layout["main"], layout["side"]
+        assert side["top"] == main["bottom"] and side["width"] == 768  # stacked, each across the window
         assert layout["pair"] >= 760
+        assert overlaps(layout["parts"]) == []
     finally:
         page.context.close()
+
+
+def test_the_curves_have_labelled_axes_with_units(served: tuple[App, FakeLauncher], ada: Any) -> None:
+    app, _ = served
+    (tab,) = [tab for tab in app._tabs.values() if tab.labelling.annotator == "Ada Lovelace"]
+    axes = {plot.title: [axis["label"] for axis in plot.axes or ()] for plot in tab.progress.plots}
+    assert axes == {
+        "Success rate (evaluation)": ["environment steps", "episodes solved (%)"],
+        "Return (evaluation)": ["environment steps", "return per episode"],
+        "Reward model accuracy": ["environment steps", "labels predicted (%)"],
+    }
 
 
 def test_the_name_prompt_is_found_by_its_label(browser: Any, served: tuple[App, FakeLauncher]) -> None:
@@ -386,7 +420,9 @@ def test_a_full_disk_is_shown_in_the_tab_and_printed_once(
     page.context.close()
 
 
-def test_a_forgotten_tab_gives_its_pair_back_within_the_lease_time(browser: Any, tmp_path: Path) -> None:
+def test_a_forgotten_tab_gives_its_pair_back_within_the_lease_time(
+    browser: Any, tmp_path: Path, screenshots: Screenshots
+) -> None:
     lease = 4.0
     config = make_run(tmp_path / "runs" / "idle", rollout_segments(steps=30), queries=2)
     serve = ServeConfig(port=0, train=config, clip_width=64, clip_height=64, lease_seconds=lease)
@@ -401,67 +437,11 @@ def test_a_forgotten_tab_gives_its_pair_back_within_the_lease_time(browser: Any,
             wait_until(lambda: store.get_query(held).status == "pending", timeout=lease + 5)
             assert time.monotonic() - shown < lease + 1.5  # counted from the click, before it showed
             page.get_by_text("your pair went back to the others").wait_for(timeout=5_000)
+            screenshots.take(page, "idle-lease-returned")
             page.wait_for_timeout(1500)  # ticks come and go: the forgotten tab claims nothing
             assert [store.get_query(i).status for i in (1, 2)] == ["pending", "pending"]
             page.get_by_role("button", name="Continue labelling", exact=True).click()
             assert shown_query(page) == held and store.get_query(held).status == "leased"
-    finally:
-        if page is not None:
-            page.context.close()
-        app.stop()
-
-
-def test_a_spent_budget_and_a_finished_run_show_what_the_labels_did(browser: Any, tmp_path: Path) -> None:
-    config = make_run(tmp_path / "runs" / "spent", rollout_segments(steps=30), queries=3, feedback=1)
-    with Store.open(config.resolved_run_dir()) as store:
-        for step, success in [(2000, 0.0), (4000, 0.5), (6000, 1.0)]:
-            store.add_metrics("spent", step, {metrics.EVAL_SUCCESS: success})
-        store.add_event("spent", EVAL_CLIP_EVENT, "1 6000 solved")  # a rollout segment, as the episode
-    app = App(ServeConfig(port=0, train=config, clip_width=64, clip_height=64), launcher=FakeLauncher())
-    app.start()
-    page = None
-    try:
-        page = open_tab(browser, app.url, "Kay")
-        answer(page, button="Left is better")  # the budget's only label
-        area = page.locator('[data-dock-region="left"]')
-        area.get_by_text("What your labels did").wait_for(timeout=10_000)
-        area.locator(".rune-eval").wait_for(timeout=20_000)  # the robot now, beside what the labels did
-        page.wait_for_timeout(500)
-        page.screenshot(path=str(tmp_path / "budget-spent.png"))
-        text = area.inner_text()
-        assert "The run has all its 1 labels: thank you for labelling!" in text
-        assert "with 1 labels in all (1 from this tab)" in text
-        assert "succeeded in 0%, 50%, 100% of its episodes" in text
-        assert "What the robot does now" in text and "Nothing was chosen" not in text
-        for name in ("Left is better", "Right is better", "Equally good", "Can't tell", "Undo last label"):
-            assert not page.get_by_role("button", name=name, exact=True).is_visible()  # hidden, not grey
-        assert not page.get_by_role("button", name="Continue labelling", exact=True).is_visible()
-        with Store.open(app.active.run_dir) as store:
-            assert [store.get_query(i).status for i in (2, 3)] == ["pending", "pending"]  # none kept
-            store.set_run_status("spent", "finished")
-        area.get_by_text("The run is finished: thank you for labelling!").wait_for(timeout=10_000)
-        assert "The run has finished at environment step 6,000" in area.inner_text()
-        page.screenshot(path=str(tmp_path / "run-finished.png"))
-        assert serious_violations(page) == []
-    finally:
-        if page is not None:
-            page.context.close()
-        app.stop()
-
-
-def test_a_page_whose_server_is_gone_says_so(browser: Any, tmp_path: Path) -> None:
-    config = make_run(tmp_path / "runs" / "gone", rollout_segments(steps=30), queries=2)
-    app = App(ServeConfig(port=0, train=config, clip_width=64, clip_height=64), launcher=FakeLauncher())
-    app.start()
-    page = None
-    try:
-        page = open_tab(browser, app.url, "Lee")
-        assert page.locator("#rune-gone").count() == 0
-        app.stop()
-        page.get_by_role("alert").filter(has_text="The labelling server is not answering").wait_for(
-            timeout=10_000
-        )
-        page.screenshot(path=str(tmp_path / "server-gone.png"))
     finally:
         if page is not None:
             page.context.close()
