@@ -9,8 +9,9 @@ labelling panel is widened over it (the docked panels lie above the canvas), up 
 the notice is closed as soon as it shows. viser also leaves its icon buttons and progress bars
 unnamed and draws small text in shades below WCAG AA's contrast: the script names them and darkens
 those shades (axe-core checks the page in tests/test_browser.py). When the server is gone, viser
-only greys the page: the script says so over it. None of it depends on the run:
-the script is static.
+only greys the page: the script says so over it. The keyboard reaches every control: the script
+puts the scrolling panels and the folders' titles in the Tab order, and the stylesheet draws the
+focus plainly. None of it depends on the run: the script is static.
 """
 
 from __future__ import annotations
@@ -90,6 +91,12 @@ ICON_NAMES = {
 PROGRESS_NAME = "Labels given, of the run's budget"
 """The name of the page's one progress bar (the Progress tab's label budget), which viser leaves unnamed."""
 
+FOLDER_TOGGLE = (
+    ".mantine-Paper-root > svg.tabler-icon-chevron-down, .mantine-Paper-root > svg.tabler-icon-chevron-up"
+)
+"""The chevron in the title of each of viser's folders ("Download the labels", "New run"): the title
+opens the folder on a click, but neither the Tab key nor a screen reader finds it as a control."""
+
 SOFTWARE_GL_NOTICE = "Software WebGL rendering detected"
 """The title of viser's notice about software WebGL, which this app has no use for."""
 
@@ -151,14 +158,30 @@ PAGE_JS = f"""
     for (const area of document.querySelectorAll(".mantine-ScrollArea-viewport:not([tabindex])")) {{
       area.tabIndex = 0;
     }}
+    // A folder's title opens and closes it on a click only: make it a button the keyboard finds.
+    for (const icon of document.querySelectorAll({json.dumps(FOLDER_TOGGLE)})) {{
+      const title = icon.parentElement;
+      if (!title.hasAttribute("tabindex")) {{
+        title.tabIndex = 0;
+        title.setAttribute("role", "button");
+        title.addEventListener("keydown", (event) => {{
+          if (event.key !== "Enter" && event.key !== " ") return;
+          event.preventDefault();
+          title.click();
+        }});
+      }}
+      title.setAttribute("aria-expanded", String(icon.classList.contains("tabler-icon-chevron-up")));
+    }}
   }};
   fix();
   new MutationObserver(fix).observe(document.body, {{ childList: true, subtree: true }});
 }})();
 """
 """Adds `LAYOUT_CSS`, `READABLE_CSS` and `FOCUS_CSS` to the page once; as the page changes, closes the
-software-WebGL notice, names what viser leaves unnamed (`ICON_NAMES`, `PROGRESS_NAME`) and says
-`SERVER_GONE` while viser has lost the server (its `CONNECTED_ICON` gone)."""
+software-WebGL notice, names what viser leaves unnamed (`ICON_NAMES`, `PROGRESS_NAME`), says
+`SERVER_GONE` while viser has lost the server (its `CONNECTED_ICON` gone), and puts the scrolling
+panels and the folders' titles (`FOLDER_TOGGLE`) in the Tab order, a title opened by Enter or Space
+and saying whether it is open."""
 
 
 def run_page_script(client: viser.ClientHandle, source: str) -> None:

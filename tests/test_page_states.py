@@ -53,8 +53,10 @@ FOCUSED = f"""(() => {{
 
 CONTROLS = f"""(() => [...document.querySelectorAll("button, input, textarea, [role=tab], [tabindex='0']")]
   .filter((e) => e.checkVisibility() && e.getBoundingClientRect().width > 0 && !e.disabled)
+  .filter((e) => e.tabIndex >= 0 && !e.closest("[aria-hidden=true]"))
   .map({NAME}))()"""
-"""The names of the page's visible, enabled controls."""
+"""The names of the page's visible, enabled controls, less those a widget keeps out of the Tab order
+on purpose (a number field's step arrows: its arrow keys step it)."""
 
 
 class Journey:
@@ -80,6 +82,17 @@ class Journey:
             if self.page.evaluate(FOCUSED)["name"] == name:
                 return count
         raise AssertionError(f"{name!r} is not reached by Tab in {presses} presses")
+
+    def tab_around(self, presses: int = 70) -> set[str]:
+        """Press Tab `presses` times (round the page and more); the names of the controls it
+        reached, each of which showed its focus ring."""
+        reached = set()
+        for _ in range(presses):
+            self.page.keyboard.press("Tab")
+            focused = self.page.evaluate(FOCUSED)
+            assert focused["tag"] == "BODY" or focused["ring"] >= 3, focused
+            reached.add(focused["name"])
+        return reached
 
     def trainer_step(self, step: int) -> None:
         """The trainer reports an episode's end at env step `step`."""
@@ -152,17 +165,19 @@ def test_every_control_of_a_pair_on_screen_is_reached_by_tab_and_the_side_tabs_o
     page.wait_for_function("document.querySelector('.rune-pair video').readyState >= 3", timeout=10_000)
     screenshots.take(page, "pair-on-screen")
     controls = set(page.evaluate(CONTROLS))
-    reached = set()
-    for _ in range(60):
-        page.keyboard.press("Tab")
-        focused = page.evaluate(FOCUSED)
-        reached.add(focused["name"])
-        assert focused["tag"] == "BODY" or focused["ring"] >= 3, focused  # the focus always shows
-    assert controls <= reached, controls - reached
     assert {"Left is better", "Right is better", "Equally good", "Can't tell", "Undo last label"} <= controls
+    assert controls <= journey.tab_around(), controls
     journey.tab_to("Run")
     page.keyboard.press("Enter")
     page.get_by_role("button", name="Pause training", exact=True).wait_for(timeout=10_000)
+    journey.tab_to("New run")  # a folder's title
+    assert page.evaluate("document.activeElement.getAttribute('aria-expanded')") == "false"
+    page.keyboard.press("Enter")
+    page.get_by_role("button", name="Start new run", exact=True).wait_for(timeout=10_000)
+    assert page.get_by_role("button", name="New run", exact=True).get_attribute("aria-expanded") == "true"
+    controls = set(page.evaluate(CONTROLS))
+    assert {"Task", "Method", "Label budget", "Start new run", "Download the labels"} <= controls
+    assert controls <= journey.tab_around(), controls
     journey.tab_to("Progress")
     page.keyboard.press("Enter")
     page.get_by_role("button", name="Pause training", exact=True).wait_for(state="hidden", timeout=10_000)
