@@ -21,9 +21,9 @@ if TYPE_CHECKING:
 PLOT_ASPECT = 1.6
 """Width to height of a curve in the side panel: tall enough for its y axis's label, with the unit."""
 
-AXIS_FONT = "12px system-ui, sans-serif"
-"""The axes' labels in the size of their values (uPlot's default is 14 px bold, which the long
-labels with units cannot fit)."""
+AXIS_FONT, AXIS_LABEL_SIZE = "12px system-ui, sans-serif", 20
+"""The axes' labels in the size of their values, in a band `AXIS_LABEL_SIZE` px deep (uPlot's
+default is 14 px bold in 30 px, which the long labels with units cannot fit)."""
 
 PLOT_PADDING = (16, 28, 4, 4)
 """Pixels around a plot (top, right, bottom, left): room for the y axis's top value and the x
@@ -63,8 +63,8 @@ def _plot(
         title=title,
         scales={"x": {"time": False}, "y": y_scale},
         axes=(
-            viser.uplot.Axis(label=STEP_AXIS, labelFont=AXIS_FONT, labelSize=20),
-            viser.uplot.Axis(label=axis, labelFont=AXIS_FONT, labelSize=20),
+            viser.uplot.Axis(label=STEP_AXIS, labelFont=AXIS_FONT, labelSize=AXIS_LABEL_SIZE),
+            viser.uplot.Axis(label=axis, labelFont=AXIS_FONT, labelSize=AXIS_LABEL_SIZE),
         ),
         aspect=aspect,
         padding=PLOT_PADDING,

@@ -212,7 +212,9 @@ def test_a_narrow_window_puts_the_panel_under_the_pair(
         page.context.close()
 
 
-def test_the_curves_have_labelled_axes_with_units(served: tuple[App, FakeLauncher], ada: Any) -> None:
+def test_the_curves_have_labelled_axes_with_units_and_tell_their_lines_apart_without_colour(
+    served: tuple[App, FakeLauncher], ada: Any
+) -> None:
     app, _ = served
     (tab,) = [tab for tab in app._tabs.values() if tab.labelling.annotator == "Ada Lovelace"]
     axes = {plot.title: [axis["label"] for axis in plot.axes or ()] for plot in tab.progress.plots}
@@ -221,6 +223,8 @@ def test_the_curves_have_labelled_axes_with_units(served: tuple[App, FakeLaunche
         "Return (evaluation)": ["environment steps", "return per episode"],
         "Reward model accuracy": ["environment steps", "labels predicted (%)"],
     }
+    (accuracy,) = [plot for plot in tab.progress.plots if len(plot.series) == 3]
+    assert [series.get("dash") for series in accuracy.series[1:]] == [None, (6.0, 4.0)]  # one dashed
 
 
 def test_the_name_prompt_is_found_by_its_label(browser: Any, served: tuple[App, FakeLauncher]) -> None:
