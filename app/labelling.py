@@ -11,6 +11,7 @@ the Progress tab says it, with its clip of the robot now.
 
 from __future__ import annotations
 
+import json
 import threading
 from collections.abc import Callable
 from typing import Any, Literal
@@ -19,6 +20,7 @@ import viser
 
 from app.clips import SPEEDS, EvalClip, clip_html, eval_clip_html, notice_html
 from app.messages import plain
+from app.page import run_page_script
 from app.panels import outcome_text, success_data, success_plot
 from app.runs import ActiveRun, instruction
 from app.session import LabellingSession, Screen, Update
@@ -72,12 +74,30 @@ click on the label finds the input; this script (static, no data in it) links th
 changes."""
 
 
-def link_labels_to_inputs(client: viser.ClientHandle) -> None:
-    """Run `LINK_LABELS_JS` in the tab (viser has no public call for page scripts; its Plotly setup
-    uses this message)."""
-    from viser import _messages
+NAME_LABEL, START_LABEL = "Your name", "Start labelling"
 
-    client.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=LINK_LABELS_JS))
+SEND_WAIT_MS = 200
+"""How long Enter in the name field waits before it presses Start: viser sends a typed value at
+most every 50 ms, and a click at once, which would otherwise reach the server before the name."""
+
+START_ON_ENTER_JS = f"""
+(() => {{
+  document.addEventListener("keydown", (event) => {{
+    if (event.key !== "Enter" || event.target.labels?.[0]?.textContent !== {json.dumps(NAME_LABEL)}) return;
+    const buttons = [...document.querySelectorAll("button")];
+    const start = buttons.find((button) => button.textContent.trim() === {json.dumps(START_LABEL)});
+    if (start) setTimeout(() => start.click(), {SEND_WAIT_MS});
+  }});
+}})();
+"""
+"""Enter in the name field presses Start labelling, as a form's Enter does (static: the labels are
+the app's own). It finds the field by its label, which `LINK_LABELS_JS` ties to it."""
+
+
+def link_labels_to_inputs(client: viser.ClientHandle) -> None:
+    """Run `LINK_LABELS_JS` and `START_ON_ENTER_JS` in the tab."""
+    run_page_script(client, LINK_LABELS_JS)
+    run_page_script(client, START_ON_ENTER_JS)
 
 
 def pair_description(query: Query, question: str) -> str:
@@ -122,15 +142,15 @@ class LabellingView:
     def _build(self, gui: viser.GuiApi) -> None:
         self._title = gui.add_markdown(f"#### {plain(instruction(self._run.config.task))}")
         self._status = gui.add_markdown("")
-        self._clip = gui.add_html(notice_html("Type your name below and press Start labelling."))
+        self._clip = gui.add_html(notice_html(f"Type your name below and press Enter or {START_LABEL}."))
         self._outcome = gui.add_markdown("", visible=False)
         self._curve = success_plot(gui, CURVE_ASPECT, visible=False)
         self._curve_points = 0
         self._robot_title = gui.add_markdown("**What the robot does now**", visible=False)
         self._robot_clip = gui.add_html("", visible=False)
-        self._name = gui.add_text("Your name", "", hint="Recorded with every label you give")
+        self._name = gui.add_text(NAME_LABEL, "", hint="Recorded with every label you give")
         link_labels_to_inputs(self.client)
-        self._start = gui.add_button("Start labelling", color="green")
+        self._start = gui.add_button(START_LABEL, color="green")
         self._start.on_click(lambda _: self._on_start())
         self._choices = [
             gui.add_button(label, visible=False, hint=f"Hotkey {key}") for _, label, key in CHOICES

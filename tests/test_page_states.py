@@ -142,10 +142,10 @@ def test_the_name_prompt_is_used_by_keyboard_alone_before_the_first_pairs(
     assert page.evaluate(FOCUSED) == {"tag": "INPUT", "name": "Your name", "ring": 3}
     page.keyboard.type("Kim")
     page.keyboard.press("Tab")
-    focused = page.evaluate(FOCUSED)
-    assert focused == {"tag": "BUTTON", "name": "Start labelling", "ring": 3}
-    page.wait_for_timeout(300)  # the typed name reaches the server before the key does
-    page.keyboard.press("Enter")
+    assert page.evaluate(FOCUSED) == {"tag": "BUTTON", "name": "Start labelling", "ring": 3}
+    page.keyboard.press("Shift+Tab")
+    assert page.evaluate(FOCUSED)["name"] == "Your name"
+    page.keyboard.press("Enter")  # in the name field: as a form's Enter, it starts
     journey.says("Nothing to label right now: the trainer is collecting.")
     journey.says(
         "The first pairs come once the random seed steps are done, in about 800 more environment steps."
