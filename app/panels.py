@@ -29,6 +29,10 @@ PLOT_PADDING = (16, 28, 4, 4)
 """Pixels around a plot (top, right, bottom, left): room for the y axis's top value and the x
 axis's last, which uPlot's default cuts in half."""
 
+ROBOT_WIDTH = 240
+"""The widest the Progress tab shows the robot's latest evaluation episode, in pixels: across the
+side panel, the square clip would push the curves below a 1280x800 window."""
+
 STEP_AXIS = "environment steps"
 """The x axis of every curve: the run's progress, in the unit its budget and schedule are counted in."""
 
@@ -200,7 +204,9 @@ class ProgressView:
         only when they change."""
         if robot is not None and robot.segment_id != self._robot_shown:
             self._robot_shown = robot.segment_id
-            self._robot.content = eval_clip_html(robot)
+            self._robot.content = (
+                f'<div style="max-width:{ROBOT_WIDTH}px;margin:0 auto">{eval_clip_html(robot)}</div>'
+            )
             self._robot_title.visible = self._robot.visible = True
         outcome = outcome_text(snapshot, labelled)
         if outcome != self._outcome.content:
