@@ -8,10 +8,11 @@ its first camera message. So the canvas stays where viser puts it and keeps draw
 labelling panel is widened over it (the docked panels lie above the canvas), up to the side panel;
 the notice is closed as soon as it shows. viser also leaves its icon buttons and progress bars
 unnamed and draws small text in shades below WCAG AA's contrast: the script names them and darkens
-those shades (axe-core checks the page in tests/test_browser.py). When the server is gone, viser
-only greys the page: the script says so over it. The keyboard reaches every control: the script
-puts the scrolling panels and the folders' titles in the Tab order, and the stylesheet draws the
-focus plainly. None of it depends on the run: the script is static.
+those shades (axe-core checks the page in tests/test_browser.py and tests/test_page_states.py).
+When the server is gone, viser only greys the page: the script says so over it. The keyboard
+reaches every control: the script puts the scrolling panels and the folders' titles in the Tab
+order, and the stylesheet draws the focus plainly. None of it depends on the run: the script is
+static.
 """
 
 from __future__ import annotations

@@ -178,6 +178,7 @@ def test_every_control_of_a_pair_on_screen_is_reached_by_tab_and_the_side_tabs_o
     controls = set(page.evaluate(CONTROLS))
     assert {"Task", "Method", "Label budget", "Start new run", "Download the labels"} <= controls
     assert controls <= journey.tab_around(), controls
+    assert serious_violations(page) == []  # the operator's Run tab, its form open
     journey.tab_to("Progress")
     page.keyboard.press("Enter")
     page.get_by_role("button", name="Pause training", exact=True).wait_for(state="hidden", timeout=10_000)
