@@ -176,13 +176,28 @@ PAGE_JS = f"""
   }};
   fix();
   new MutationObserver(fix).observe(document.body, {{ childList: true, subtree: true }});
+  // A focused button disabled for a while (a choice, while the next pair renders) loses the focus
+  // to the page, and a keyboard user would have to Tab back from the top: it gets it back once it
+  // is enabled again, unless the focus went elsewhere meanwhile.
+  let focused = null, dropped = null;
+  document.addEventListener("focusin", (event) => {{ focused = event.target; dropped = null; }});
+  new MutationObserver((changes) => {{
+    for (const {{ target }} of changes) {{
+      if (target.disabled && target === focused) {{
+        dropped = target;
+      }} else if (!target.disabled && target === dropped) {{
+        dropped = null;
+        if (document.activeElement === document.body || document.activeElement === target) target.focus();
+      }}
+    }}
+  }}).observe(document.body, {{ attributes: true, attributeFilter: ["disabled"], subtree: true }});
 }})();
 """
 """Adds `LAYOUT_CSS`, `READABLE_CSS` and `FOCUS_CSS` to the page once; as the page changes, closes the
 software-WebGL notice, names what viser leaves unnamed (`ICON_NAMES`, `PROGRESS_NAME`), says
 `SERVER_GONE` while viser has lost the server (its `CONNECTED_ICON` gone), and puts the scrolling
 panels and the folders' titles (`FOLDER_TOGGLE`) in the Tab order, a title opened by Enter or Space
-and saying whether it is open."""
+and saying whether it is open; a focused button that is disabled for a while gets its focus back."""
 
 
 def run_page_script(client: viser.ClientHandle, source: str) -> None:

@@ -160,7 +160,7 @@ def test_every_control_of_a_pair_on_screen_is_reached_by_tab_and_the_side_tabs_o
     page, store = journey.page, journey.store
     store.add_event(RUN, "phase", "learning")
     journey.trainer_step(SEED_STEPS)
-    journey.ask(QUEUE_MAX, session=0)
+    journey.ask(1, session=0)
     shown_query(page)
     page.wait_for_function("document.querySelector('.rune-pair video').readyState >= 3", timeout=10_000)
     screenshots.take(page, "pair-on-screen")
@@ -191,9 +191,11 @@ def test_a_pair_is_labelled_by_keyboard_alone_with_the_focus_on_a_button(journey
     assert page.evaluate(FOCUSED)["ring"] == 3
     page.wait_for_timeout(300)  # people look before they choose
     page.keyboard.press("Enter")
-    page.wait_for_function(f"document.querySelector('.rune-pair')?.dataset.queryId !== '{first}'")
+    journey.says("Nothing to label right now")  # the choices disabled: the browser drops their focus
+    journey.ask(1, session=0)
     second = shown_query(page)
-    assert page.evaluate(FOCUSED)["tag"] == "BUTTON"  # the focus stays on the choices
+    page.wait_for_function("document.activeElement.tagName === 'BUTTON'", timeout=10_000)
+    assert page.evaluate(FOCUSED) == {"tag": "BUTTON", "name": "Left is better", "ring": 3}  # given back
     page.wait_for_timeout(300)
     page.keyboard.press("2")  # a hotkey, with a screen reader's focus on a button
     journey.says("Saved: right is better")
