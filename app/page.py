@@ -21,9 +21,11 @@ import json
 
 import viser
 
-SIDE_MIN, SIDE_GAP, SIDE_MAX = 216, 860, 420
+SIDE_MIN, SIDE_GAP, SIDE_MAX = 210, 860, 420
 """The side panel's width in pixels: the window's width less `SIDE_GAP` (the labelling panel's
-share, 400 px a segment of the pair and its margins), kept within `SIDE_MIN` and `SIDE_MAX`."""
+share, 400 px a segment of the pair and its margins), kept within `SIDE_MIN` and `SIDE_MAX`. At
+`SIDE_MIN` a 1024 px window (a common laptop's) still gives each segment of a pair 400 px, the
+separator between them and the panel's margins aside."""
 
 NARROW, SIDE_BELOW = 800, 280
 """In a window at most `NARROW` px wide (a tablet) the side panel goes under the labelling panel,

@@ -20,6 +20,7 @@ from test_app import FakeLauncher, make_run, rollout_segments, wait_until
 
 from app.config import ServeConfig
 from app.server import App
+from rune.render.clips import PairLayout
 from rune.store import Store
 
 playwright_sync = pytest.importorskip("playwright.sync_api")
@@ -158,6 +159,11 @@ LAYOUT = """(() => {
 """The labelling panel (`main`), the side panel, and the boxes of what they show: the pair, the
 buttons and the text of the labelling panel (`parts`), and the side panel's curves' plotting areas."""
 
+_CLIP = ServeConfig()
+SEGMENT_SHARE = _CLIP.clip_width / PairLayout(_CLIP.clip_width, _CLIP.clip_height).size[0]
+"""The share of a pair's width that each segment takes at `rune serve`'s clip size (the rest is the
+separator between them): the page scales the tests' small clips to the same width."""
+
 CHOICES_AND_UNDO = ("Left is better", "Right is better", "Equally good", "Can't tell", "Undo last label")
 
 
@@ -184,7 +190,7 @@ def test_the_pair_and_the_panel_share_the_window_and_nothing_overlaps(
         screenshots.take(page, f"labelling-{width}x{height}")
         main, side, parts = layout["main"], layout["side"], layout["parts"]
         assert "WebGL" not in layout["text"]
-        assert layout["pair"] >= 800  # at least 400 px a segment
+        assert layout["pair"] * SEGMENT_SHARE >= 400  # at least 400 px a segment
         assert side["left"] == main["right"]  # no empty 3D canvas between the pair and the side panel
         assert overlaps(parts) == [] and overlaps(layout["curves"]) == []
         assert all(main["left"] <= part["left"] and part["right"] <= main["right"] for part in parts)
@@ -192,7 +198,7 @@ def test_the_pair_and_the_panel_share_the_window_and_nothing_overlaps(
         named = {part["name"]: part for part in parts}
         assert all(named[name]["bottom"] <= height for name in CHOICES_AND_UNDO)  # in view, unscrolled
         plotted = min(curve["width"] for curve in layout["curves"])  # the plotting areas, axes aside
-        assert plotted >= (280 if width >= 1280 else 95)  # at 1024 the pair takes the width: trends only
+        assert plotted >= (280 if width >= 1280 else 90)  # at 1024 the pair takes the width: trends only
     finally:
         page.context.close()
 
