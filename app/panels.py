@@ -18,8 +18,9 @@ from rune.store import StoreError
 if TYPE_CHECKING:
     from app.server import App, TrainerStatus
 
-PLOT_ASPECT = 1.6
-"""Width to height of a curve in the side panel: tall enough for its y axis's label, with the unit."""
+PLOT_HEIGHT = 240
+"""The height of a curve in the side panel, in pixels, however narrow the panel: its y axis's label,
+with the unit, needs it (a width-to-height ratio would cut it in a 1024 px window)."""
 
 AXIS_FONT, AXIS_LABEL_SIZE = "12px system-ui, sans-serif", 20
 """The axes' labels in the size of their values, in a band `AXIS_LABEL_SIZE` px deep (uPlot's
@@ -49,11 +50,12 @@ def _plot(
     color: str,
     y_range: tuple[float, float] | None,
     more: tuple[tuple[str, str], ...] = (),
-    aspect: float = PLOT_ASPECT,
+    aspect: float | None = None,
     visible: bool = True,
 ) -> viser.GuiUplotHandle:
     """A plot of one series against env steps, its y axis labelled `axis` (with the unit), and of
-    each (label, colour) in `more` beside it, dashed."""
+    each (label, colour) in `more` beside it, dashed; `PLOT_HEIGHT` tall, or `aspect` times as wide
+    as tall."""
     y_scale: viser.uplot.Scale = {"auto": True} if y_range is None else {"range": y_range}
     lines = [viser.uplot.Series(label=label, stroke=color, width=2)]
     lines += [
@@ -70,14 +72,15 @@ def _plot(
             viser.uplot.Axis(label=STEP_AXIS, labelFont=AXIS_FONT, labelSize=AXIS_LABEL_SIZE),
             viser.uplot.Axis(label=axis, labelFont=AXIS_FONT, labelSize=AXIS_LABEL_SIZE),
         ),
-        aspect=aspect,
+        aspect=aspect or 1.0,
+        height=None if aspect else PLOT_HEIGHT,
         padding=PLOT_PADDING,
         visible=visible,
     )
 
 
 def success_plot(
-    gui: viser.GuiApi, aspect: float = PLOT_ASPECT, visible: bool = True
+    gui: viser.GuiApi, aspect: float | None = None, visible: bool = True
 ) -> viser.GuiUplotHandle:
     """The evaluation success rate against env steps, in percent: the Progress tab's first curve,
     and the labelling area's once no more labels are asked."""
