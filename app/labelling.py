@@ -11,6 +11,7 @@ the Progress tab says it, with its clip of the robot now.
 
 from __future__ import annotations
 
+import json
 import threading
 from collections.abc import Callable
 from typing import Any, Literal
@@ -19,7 +20,8 @@ import viser
 
 from app.clips import SPEEDS, EvalClip, clip_html, eval_clip_html, notice_html
 from app.messages import plain
-from app.panels import outcome_text
+from app.page import run_page_script
+from app.panels import outcome_text, success_data, success_plot
 from app.runs import ActiveRun, instruction
 from app.session import LabellingSession, Screen, Update
 from app.session import after_choice_text as after_choice_text
@@ -36,11 +38,19 @@ CHOICES: tuple[tuple[Choice, str, Literal["1", "2", "3", "4"]], ...] = (
 
 UNDO_LABEL = "Undo last label"
 
-ROBOT_WIDTH = 560
+ROBOT_WIDTH = 360
 """The widest the labelling area shows the robot's latest evaluation episode, in pixels: it sits
-under what the labels did, which should stay in view."""
+under what the labels did and their success curve, which should stay in view."""
+
+CURVE_ASPECT = 3.5
+"""Width to height of the success curve under what the labels did: flatter than the Progress tab's,
+as it spans the labelling area."""
 
 CONTINUE_LABEL = "Continue labelling"
+
+RUN_HELD = {"paused": "training paused by the operator", "failed": "the trainer has stopped"}
+"""What the status line adds while the run is held: the pairs already asked can still be labelled,
+but no new ones come."""
 
 NAME_KEY = "rune-annotator"
 """localStorage key that remembers the name typed in this browser."""
@@ -64,12 +74,30 @@ click on the label finds the input; this script (static, no data in it) links th
 changes."""
 
 
-def link_labels_to_inputs(client: viser.ClientHandle) -> None:
-    """Run `LINK_LABELS_JS` in the tab (viser has no public call for page scripts; its Plotly setup
-    uses this message)."""
-    from viser import _messages
+NAME_LABEL, START_LABEL = "Your name", "Start labelling"
 
-    client.gui._websock_interface.queue_message(_messages.RunJavascriptMessage(source=LINK_LABELS_JS))
+SEND_WAIT_MS = 200
+"""How long Enter in the name field waits before it presses Start: viser sends a typed value at
+most every 50 ms, and a click at once, which would otherwise reach the server before the name."""
+
+START_ON_ENTER_JS = f"""
+(() => {{
+  document.addEventListener("keydown", (event) => {{
+    if (event.key !== "Enter" || event.target.labels?.[0]?.textContent !== {json.dumps(NAME_LABEL)}) return;
+    const buttons = [...document.querySelectorAll("button")];
+    const start = buttons.find((button) => button.textContent.trim() === {json.dumps(START_LABEL)});
+    if (start) setTimeout(() => start.click(), {SEND_WAIT_MS});
+  }});
+}})();
+"""
+"""Enter in the name field presses Start labelling, as a form's Enter does (static: the labels are
+the app's own). It finds the field by its label, which `LINK_LABELS_JS` ties to it."""
+
+
+def link_labels_to_inputs(client: viser.ClientHandle) -> None:
+    """Run `LINK_LABELS_JS` and `START_ON_ENTER_JS` in the tab."""
+    run_page_script(client, LINK_LABELS_JS)
+    run_page_script(client, START_ON_ENTER_JS)
 
 
 def pair_description(query: Query, question: str) -> str:
@@ -114,13 +142,15 @@ class LabellingView:
     def _build(self, gui: viser.GuiApi) -> None:
         self._title = gui.add_markdown(f"#### {plain(instruction(self._run.config.task))}")
         self._status = gui.add_markdown("")
-        self._clip = gui.add_html(notice_html("Type your name below and press Start labelling."))
+        self._clip = gui.add_html(notice_html(f"Type your name below and press Enter or {START_LABEL}."))
         self._outcome = gui.add_markdown("", visible=False)
+        self._curve = success_plot(gui, CURVE_ASPECT, visible=False)
+        self._curve_points = 0
         self._robot_title = gui.add_markdown("**What the robot does now**", visible=False)
         self._robot_clip = gui.add_html("", visible=False)
-        self._name = gui.add_text("Your name", "", hint="Recorded with every label you give")
+        self._name = gui.add_text(NAME_LABEL, "", hint="Recorded with every label you give")
         link_labels_to_inputs(self.client)
-        self._start = gui.add_button("Start labelling", color="green")
+        self._start = gui.add_button(START_LABEL, color="green")
         self._start.on_click(lambda _: self._on_start())
         self._choices = [
             gui.add_button(label, visible=False, hint=f"Hotkey {key}") for _, label, key in CHOICES
@@ -251,15 +281,22 @@ class LabellingView:
         self._clip.visible = not ended
         self._outcome.visible = ended
         self._robot_title.visible = self._robot_clip.visible = ended and self._robot_shown is not None
+        self._curve.visible = ended and self._curve_points > 0
         started = self.session.annotator is not None
         for button in (*self._choices, self._playback, self._undo):
             button.visible = started and not ended
         self._continue.visible = False
 
     def _draw_outcome(self, notice: str) -> None:
-        """The Progress tab's account of the labels, and its clip of the robot, in the labelling area."""
+        """The Progress tab's account of the labels, its success curve and its clip of the robot, in
+        the labelling area (the curve and the clip sent again only when they change)."""
         outcome = outcome_text(self._snapshot, self.session.labelled)
         self._outcome.content = f"**{notice}**\n\n{outcome}" if outcome else f"**{notice}**"
+        success = self._snapshot.success
+        if len(success) and len(success) != self._curve_points:
+            self._curve_points = len(success)
+            self._curve.data = success_data(success)
+            self._curve.visible = True
         robot = self._robot
         if robot is not None and robot.segment_id != self._robot_shown:
             self._robot_shown = robot.segment_id
@@ -282,4 +319,6 @@ class LabellingView:
             parts.append(f"{plain(session.annotator)}: {session.labelled} labels")
         if same_run:
             parts.append(f"run: {snapshot.labels_used} of {snapshot.budget} labels")
+        if same_run and snapshot.status in RUN_HELD:
+            parts.append(RUN_HELD[snapshot.status])
         return " · ".join(parts)

@@ -8,9 +8,11 @@ its first camera message. So the canvas stays where viser puts it and keeps draw
 labelling panel is widened over it (the docked panels lie above the canvas), up to the side panel;
 the notice is closed as soon as it shows. viser also leaves its icon buttons and progress bars
 unnamed and draws small text in shades below WCAG AA's contrast: the script names them and darkens
-those shades (axe-core checks the page in tests/test_browser.py). When the server is gone, viser
-only greys the page: the script says so over it. None of it depends on the run:
-the script is static.
+those shades (axe-core checks the page in tests/test_browser.py and tests/test_page_states.py).
+When the server is gone, viser only greys the page: the script says so over it. The keyboard
+reaches every control: the script puts the scrolling panels and the folders' titles in the Tab
+order, and the stylesheet draws the focus plainly. None of it depends on the run: the script is
+static.
 """
 
 from __future__ import annotations
@@ -19,16 +21,26 @@ import json
 
 import viser
 
-SIDE_MIN, SIDE_GAP, SIDE_MAX = 216, 860, 420
+SIDE_MIN, SIDE_GAP, SIDE_MAX = 210, 860, 420
 """The side panel's width in pixels: the window's width less `SIDE_GAP` (the labelling panel's
-share, 400 px a segment of the pair and its margins), kept within `SIDE_MIN` and `SIDE_MAX`."""
+share, 400 px a segment of the pair and its margins), kept within `SIDE_MIN` and `SIDE_MAX`. At
+`SIDE_MIN` a 1024 px window (a common laptop's) still gives each segment of a pair 400 px, the
+separator between them and the panel's margins aside."""
 
 NARROW, SIDE_BELOW = 800, 280
 """In a window at most `NARROW` px wide (a tablet) the side panel goes under the labelling panel,
 across the whole width, `SIDE_BELOW` px tall (or half the window, if that is taller): side by
 side, the pair would be too small to judge. Each panel scrolls on its own."""
 
+PAIR_MIN, PAIR_RESERVE = 820, 380
+"""The pair is as wide as the labelling panel, but no taller than the window less `PAIR_RESERVE` px
+(the title and status above it, the choices, playback and undo below): the choices stay in view
+without scrolling in a tall window too (at 1920x1080, 1,400 px instead of 1,500). It never
+shrinks under `PAIR_MIN` px for that: 400 px a segment and their separator come first."""
+
 _TOP = f"max(50%, calc(100% - {SIDE_BELOW}px))"
+
+_PAIR = f"min(100%, max({PAIR_MIN}px, calc((100vh - {PAIR_RESERVE}px) * 2)))"
 
 _SIDE = f"clamp({SIDE_MIN}px, calc(100% - {SIDE_GAP}px), {SIDE_MAX}px)"
 
@@ -37,6 +49,7 @@ LAYOUT_CSS = f"""
 [data-dock-region="left"] {{ width: calc(100% - {_SIDE}) !important; }}
 [data-dock-region] > div:nth-child(2) > div {{ width: 100% !important; }}
 [data-dock-region] > div:nth-child(3) {{ display: none; }}
+.rune-pair, .rune-notice {{ width: {_PAIR}; margin: 0 auto; }}
 @media (max-width: {NARROW}px) {{
   [data-dock-region="left"] {{ width: 100% !important; bottom: auto !important; height: {_TOP}; }}
   [data-dock-region="right"] {{ width: 100% !important; top: {_TOP} !important; }}
@@ -45,7 +58,8 @@ LAYOUT_CSS = f"""
 """The labelling panel (docked left) takes the width the side panel (docked right) leaves, over the
 canvas, and each panel fills its region; `!important` because viser sets these widths inline, from
 the server's `set_width`. The regions' resize handles go: the widths follow the window instead.
-A narrow window stacks the two (`NARROW`)."""
+The pair (or the notice in its place) keeps the choices in view (`PAIR_RESERVE`). A narrow window
+stacks the two panels (`NARROW`)."""
 
 READABLE_CSS = """
 html:root[data-mantine-color-scheme] {
@@ -62,6 +76,14 @@ html:root[data-mantine-color-scheme] {
 """Mantine's shades for the colours the app's widgets use, one or two darker: at least 4.5:1 against
 white for small text (WCAG AA), where Mantine's defaults give 3.3 to 4.2."""
 
+FOCUS_CSS = """
+:focus-visible { outline: 3px solid #212529 !important; outline-offset: 2px !important; }
+.mantine-ScrollArea-viewport:focus-visible { outline-offset: -3px !important; }
+"""
+"""The keyboard's focus as a 3 px near-black ring around the control, on every control: Mantine's
+own ring is the buttons' blue on blue buttons, which the eye barely finds. A scrolling panel's ring
+is drawn inside it, where its edges would clip one outside."""
+
 ICON_NAMES = {
     "list-search": "Commands",
     "adjustments": "Configuration and diagnostics",
@@ -71,6 +93,12 @@ ICON_NAMES = {
 
 PROGRESS_NAME = "Labels given, of the run's budget"
 """The name of the page's one progress bar (the Progress tab's label budget), which viser leaves unnamed."""
+
+FOLDER_TOGGLE = (
+    ".mantine-Paper-root > svg.tabler-icon-chevron-down, .mantine-Paper-root > svg.tabler-icon-chevron-up"
+)
+"""The chevron in the title of each of viser's folders ("Download the labels", "New run"): the title
+opens the folder on a click, but neither the Tab key nor a screen reader finds it as a control."""
 
 SOFTWARE_GL_NOTICE = "Software WebGL rendering detected"
 """The title of viser's notice about software WebGL, which this app has no use for."""
@@ -97,7 +125,7 @@ PAGE_JS = f"""
   if (document.getElementById("rune-layout")) return;
   const style = document.createElement("style");
   style.id = "rune-layout";
-  style.textContent = {json.dumps(LAYOUT_CSS + READABLE_CSS)};
+  style.textContent = {json.dumps(LAYOUT_CSS + READABLE_CSS + FOCUS_CSS)};
   document.head.appendChild(style);
   const icons = {json.dumps(ICON_NAMES)};
   const fix = () => {{
@@ -133,14 +161,45 @@ PAGE_JS = f"""
     for (const area of document.querySelectorAll(".mantine-ScrollArea-viewport:not([tabindex])")) {{
       area.tabIndex = 0;
     }}
+    // A folder's title opens and closes it on a click only: make it a button the keyboard finds.
+    for (const icon of document.querySelectorAll({json.dumps(FOLDER_TOGGLE)})) {{
+      const title = icon.parentElement;
+      if (!title.hasAttribute("tabindex")) {{
+        title.tabIndex = 0;
+        title.setAttribute("role", "button");
+        title.addEventListener("keydown", (event) => {{
+          if (event.key !== "Enter" && event.key !== " ") return;
+          event.preventDefault();
+          title.click();
+        }});
+      }}
+      title.setAttribute("aria-expanded", String(icon.classList.contains("tabler-icon-chevron-up")));
+    }}
   }};
   fix();
   new MutationObserver(fix).observe(document.body, {{ childList: true, subtree: true }});
+  // A focused button disabled for a while (a choice, while the next pair renders) loses the focus
+  // to the page, and a keyboard user would have to Tab back from the top: it gets it back once it
+  // is enabled again, unless the focus went elsewhere meanwhile.
+  let focused = null, dropped = null;
+  document.addEventListener("focusin", (event) => {{ focused = event.target; dropped = null; }});
+  new MutationObserver((changes) => {{
+    for (const {{ target }} of changes) {{
+      if (target.disabled && target === focused) {{
+        dropped = target;
+      }} else if (!target.disabled && target === dropped) {{
+        dropped = null;
+        if (document.activeElement === document.body || document.activeElement === target) target.focus();
+      }}
+    }}
+  }}).observe(document.body, {{ attributes: true, attributeFilter: ["disabled"], subtree: true }});
 }})();
 """
-"""Adds `LAYOUT_CSS` and `READABLE_CSS` to the page once; as the page changes, closes the
-software-WebGL notice, names what viser leaves unnamed (`ICON_NAMES`, `PROGRESS_NAME`) and says
-`SERVER_GONE` while viser has lost the server (its `CONNECTED_ICON` gone)."""
+"""Adds `LAYOUT_CSS`, `READABLE_CSS` and `FOCUS_CSS` to the page once; as the page changes, closes the
+software-WebGL notice, names what viser leaves unnamed (`ICON_NAMES`, `PROGRESS_NAME`), says
+`SERVER_GONE` while viser has lost the server (its `CONNECTED_ICON` gone), and puts the scrolling
+panels and the folders' titles (`FOLDER_TOGGLE`) in the Tab order, a title opened by Enter or Space
+and saying whether it is open; a focused button that is disabled for a while gets its focus back."""
 
 
 def run_page_script(client: viser.ClientHandle, source: str) -> None:
