@@ -22,6 +22,11 @@ def plain(value: object) -> str:
     return " ".join(str(value).split()).translate(_MARKDOWN_ESCAPES)
 
 
+def counted(n: int, noun: str) -> str:
+    """`1 pair`, `3 pairs`: `n` with `noun`, made plural by an `s` unless `n` is 1."""
+    return f"{n:,} {noun}" if n == 1 else f"{n:,} {noun}s"
+
+
 class ProblemLog:
     """Prints each problem once, however often the tabs and the app's threads run into it.
 

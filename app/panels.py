@@ -10,7 +10,7 @@ import viser
 import viser.uplot
 
 from app.clips import EvalClip, eval_clip_html
-from app.messages import plain
+from app.messages import counted, plain
 from app.runs import METHODS, FormError, new_run_config
 from app.stats import Curve, RunSnapshot, pace_text, percent
 from rune.store import StoreError
@@ -95,19 +95,26 @@ def success_data(curve: Curve) -> tuple[np.ndarray, np.ndarray]:
     return curve.steps, 100.0 * curve.values
 
 
+def trainer_text(phase: str | None, status: str) -> str:
+    """What the trainer does: its phase while it runs (`learning (running)`), else the run's end."""
+    if status in ("finished", "failed"):
+        return plain(status)
+    return f"{plain(phase or 'starting')} ({plain(status)})"
+
+
 def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) -> str:
     """The progress summary as markdown; agreement only for an annotator who has answered."""
     if not snapshot.exists:
         return "**Trainer:** starting the run…"
     lines = [
-        f"**Trainer:** {plain(snapshot.phase or 'starting')} ({plain(snapshot.status)})",
+        f"**Trainer:** {trainer_text(snapshot.phase, snapshot.status)}",
         f"**Environment steps:** {snapshot.env_step:,} / {snapshot.total_steps:,}",
         f"**Labels:** {snapshot.labels_used} / {snapshot.budget} in the run",
     ]
     schedule = snapshot.schedule
     if schedule is not None and schedule.continuous:
         lines.append(
-            f"**Queue:** {snapshot.session_waiting} pairs ready; labels paced over the run, "
+            f"**Queue:** {counted(snapshot.session_waiting, 'pair')} ready; labels paced over the run, "
             f"{pace_text(schedule, snapshot.env_step)}"
         )
     elif snapshot.session is not None:
@@ -116,7 +123,7 @@ def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) ->
             f"{snapshot.session_waiting} waiting"
         )
     if annotator is not None:
-        you = f"**{plain(annotator)}:** {labelled} labels in this tab"
+        you = f"**{plain(annotator)}:** {counted(labelled, 'label')} in this tab"
         agreement = snapshot.agreement.get(annotator)
         if labelled and agreement is not None and agreement.rate is not None:
             rate, decided = percent(agreement.rate), agreement.decided

@@ -376,7 +376,7 @@ def test_a_name_is_shown_as_the_text_typed_never_as_html(
     page = open_tab(browser, app.url, name, dialogs)
     query = answer(page, button="Left is better")
     page.get_by_text(f"{name}: 1 labels").first.wait_for(timeout=10_000)  # status line, after the label
-    assert page.get_by_text(f"{name}: 1 labels in this tab").is_visible()  # the progress panel
+    assert page.get_by_text(f"{name}: 1 label in this tab").is_visible()  # the progress panel
     assert page.evaluate("document.querySelectorAll('img[src=\"x\"]').length") == 0 and dialogs == []
     assert labels(app)[query] == ("left", name, "human")
     page.context.close()
@@ -387,7 +387,7 @@ def test_a_very_long_name_is_cut_to_100_characters(browser: Any, served: tuple[A
     page = open_tab(browser, app.url, "y" * 50_000)  # a frame over 64 KiB closes the connection instead
     query = answer(page, key="2")
     assert labels(app)[query] == ("right", "y" * 100, "human")
-    page.get_by_text(f"{'y' * 100}: 1 labels in this tab").wait_for(timeout=10_000)
+    page.get_by_text(f"{'y' * 100}: 1 label in this tab").wait_for(timeout=10_000)
     assert not page.evaluate("document.body.innerText.includes('y'.repeat(101))")
     page.context.close()
 
