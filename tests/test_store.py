@@ -75,7 +75,10 @@ def test_a_version_1_store_upgrades_and_keeps_its_labels(tmp_path: Path, rng: np
         rows = {
             table: list(donor._all(f"SELECT * FROM {table}")) for table in ("runs", "segments", "sessions")
         }
-        rows["queries"] = donor._all("SELECT * FROM queries")
+        rows["queries"] = donor._all(
+            "SELECT id, run_id, session, segment0_id, segment1_id, score, mean_pref, disagreement, status,"
+            " created_at FROM queries"
+        )
         rows["annotators"] = donor._all("SELECT * FROM annotators")
         rows["labels"] = donor._all(
             "SELECT id, query_id, holder, choice, annotator, source, created_at, seconds FROM labels"

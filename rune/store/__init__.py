@@ -6,13 +6,17 @@ with Store.open(run_dir) as store:
 """
 
 from rune.store.records import (
+    CHECK_KINDS,
     MAX_ANNOTATOR_LENGTH,
+    PLANNED_CHECKS,
     RUN_STATUSES,
     AnsweredPair,
+    CheckKind,
     Event,
     LabelledQuery,
     Metric,
     NewQuery,
+    QueryCheck,
     Run,
     RunStatus,
     StoreError,
@@ -22,17 +26,21 @@ from rune.store.schema import SCHEMA_VERSION
 from rune.store.store import DEFAULT_BUSY_TIMEOUT, DEFAULT_LEASE_SECONDS, STORE_FILENAME, Store, store_path
 
 __all__ = [
+    "CHECK_KINDS",
     "DEFAULT_BUSY_TIMEOUT",
     "DEFAULT_LEASE_SECONDS",
     "MAX_ANNOTATOR_LENGTH",
+    "PLANNED_CHECKS",
     "RUN_STATUSES",
     "SCHEMA_VERSION",
     "STORE_FILENAME",
     "AnsweredPair",
+    "CheckKind",
     "Event",
     "LabelledQuery",
     "Metric",
     "NewQuery",
+    "QueryCheck",
     "Run",
     "RunStatus",
     "Store",

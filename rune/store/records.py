@@ -93,6 +93,34 @@ class AnsweredPair:
     """P[segment 1 preferred]: 0.0, 0.5 or 1.0."""
 
 
+CheckKind = Literal["overlap", "repeat", "gold"]
+"""Why a pair is asked again: of a second labeller, of the same one later, or as a gold pair."""
+
+CHECK_KINDS: tuple[CheckKind, ...] = get_args(CheckKind)
+
+PLANNED_CHECKS: tuple[CheckKind, ...] = ("overlap", "repeat")
+"""The checks a new query may plan (gold pairs are marked with their truth instead)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class QueryCheck:
+    """What a query is to the labellers' checks: an original (maybe planning one) or a check."""
+
+    query_id: int
+    """The query."""
+    pair: int
+    """The original query of its pair: its own id, or `copy_of` for a check."""
+    check: CheckKind | None
+    """The check this query is; None for an original."""
+    planned: CheckKind | None
+    """An original's planned check (`overlap` or `repeat`); None if none or for a check."""
+    truth: float | None
+    """The pair's true preference, P[right better] in the original's orientation (a gold pair:
+    0 or 1); None if unknown."""
+    swapped: bool
+    """This query shows the original's segments the other way round (a repeat)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Metric:
     """One logged scalar."""

@@ -15,7 +15,7 @@ from rune.store.records import StoreError
 migrations = Migrations("rune.store")
 """The ordered migrations; a declaration, not a resource, so it lives at module level."""
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """How many migrations `migrations` holds: the version a store has after `upgrade`."""
 
 
@@ -147,6 +147,35 @@ def m002_label_undo(db: Database) -> None:
     # At most one live label per query; undone ones stay as history.
     db.execute("CREATE UNIQUE INDEX idx_labels_live_query ON labels (query_id) WHERE undone_at IS NULL")
     db.table("labels").create_index(["holder", "undone_at"])
+
+
+@migrations()
+def m003_labeller_checks(db: Database) -> None:
+    """Pairs asked again to measure labellers (overlap, repeats, gold) and labellers excluded.
+
+    An original query may plan a check (`planned_check`: `overlap` or `repeat`) or know its
+    pair's true preference (`truth`: a gold pair). A check is a query of its own, `copy_of` the
+    original and `check_kind` saying which, so each query keeps at most one live label and one
+    lease. A lease records the annotator it was claimed for, so one person in two tabs is never
+    handed the same gold pair twice. Every existing query is an original with nothing planned.
+    """
+    db.execute("ALTER TABLE queries ADD COLUMN planned_check TEXT")
+    db.execute("ALTER TABLE queries ADD COLUMN truth REAL")
+    db.execute("ALTER TABLE queries ADD COLUMN copy_of INTEGER REFERENCES queries(id)")
+    db.execute("ALTER TABLE queries ADD COLUMN check_kind TEXT")
+    db.execute("CREATE INDEX idx_queries_copy_of ON queries (copy_of) WHERE copy_of IS NOT NULL")
+    db.execute(
+        "CREATE INDEX idx_queries_checks ON queries (run_id, id)"
+        " WHERE planned_check IS NOT NULL OR truth IS NOT NULL"
+    )
+    db.execute("ALTER TABLE leases ADD COLUMN annotator TEXT")
+    db.table("exclusions").create(
+        {"run_id": str, "annotator": str, "excluded_at": str},
+        pk=("run_id", "annotator"),
+        foreign_keys=[("run_id", "runs", "id")],
+        not_null=["excluded_at"],
+        strict=True,
+    )
 
 
 def schema_version(db: Database) -> int:

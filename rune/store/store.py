@@ -13,6 +13,10 @@ Faults. Whatever SQLite raises (a full disk, a database locked too long, a damag
 transaction it interrupted is rolled back. `Store.open(path, create=False)` opens read-only, for
 callers that only look (export, render): it never creates, upgrades or writes a store.
 
+Checks. A pair may be asked again to measure the labellers (an overlap, a repeat, a gold pair:
+`rune.store.checks`); each check is a query of its own, so the leases above cover it too, and
+the label budget (`count_labels`, `answered_pairs`, `pending_count`) counts only originals.
+
 Schema and hot path. sqlite-utils owns the schema (`rune.store.schema`, ordered migrations); the
 statements a claim or a label runs are plain parametrised SQL, so a reader sees each one.
 """
@@ -33,15 +37,19 @@ from typing import Any
 
 from sqlite_utils import Database
 
-from rune.store import schema
+from rune.store import checks, schema
 from rune.store.codec import pack_array, pack_task_state, unpack_array, unpack_task_state
 from rune.store.records import (
+    CHECK_KINDS,
+    PLANNED_CHECKS,
     RUN_STATUSES,
     AnsweredPair,
+    CheckKind,
     Event,
     LabelledQuery,
     Metric,
     NewQuery,
+    QueryCheck,
     Run,
     RunStatus,
     StoreError,
@@ -472,7 +480,7 @@ class Store:
         """How many of the session's queries still wait for a label (pending or leased).
 
         `session=None` counts those of every open session of the run: the pairs a labeller may
-        still be shown.
+        still be shown. Checks (`rune.store.checks`) are extra questions, not counted here.
         """
         if session is not None:
             sql, params = (
@@ -485,31 +493,40 @@ class Store:
                 " ON s.run_id = q.run_id AND s.session = q.session WHERE q.run_id = ? AND s.closed_at IS NULL"
             )
             params = [run_id]
-        row = self._one(sql + " AND q.status != 'answered'", params)
+        row = self._one(sql + " AND q.status != 'answered' AND q.copy_of IS NULL", params)
         assert row is not None
         return int(row[0])
 
     # Leases.
 
     def claim_next(
-        self, run_id: str, holder: str, lease_seconds: float = DEFAULT_LEASE_SECONDS
+        self,
+        run_id: str,
+        holder: str,
+        lease_seconds: float = DEFAULT_LEASE_SECONDS,
+        annotator: str | None = None,
     ) -> Query | None:
         """Lease the next query to `holder`, or return None if none is waiting.
 
         A holder that already has a live lease in the run gets that query back, renewed (the most
-        recently leased first), so a reloaded tab or an undo shows the same pair again. Otherwise
-        the best pending query of an open session is leased: earliest session, highest score.
-        Expired leases return their queries to the queue first.
+        recently leased first), so a reloaded tab or an undo shows the same pair again. Otherwise,
+        given the `annotator` who will answer, a check due to them (`rune.store.checks`) comes
+        first; then the best pending query of an open session: earliest session, highest score.
+        Without an annotator no check is ever handed out. Expired leases return their queries to
+        the queue first.
         """
         now = time.time()
+        name = None if annotator is None else _annotator(annotator)
         with self.transaction():
             self._expire_leases(now)
             query_id = self._held_by(run_id, holder)
+            if query_id is None and name is not None:
+                query_id = checks.due_check(self, run_id, name, _iso(now))
             if query_id is None:
-                query_id = self._best_pending(run_id)
+                query_id = self._best_pending(run_id, name)
             if query_id is None:
                 return None
-            self._lease(query_id, holder, now, lease_seconds)
+            self._lease(query_id, holder, now, lease_seconds, name)
             return self.get_query(query_id)
 
     def _expire_leases(self, now: float) -> None:
@@ -526,21 +543,28 @@ class Store:
         )
         return None if row is None else int(row[0])
 
-    def _best_pending(self, run_id: str) -> int | None:
+    def _best_pending(self, run_id: str, annotator: str | None) -> int | None:
+        # A pair whose label was undone may come back to the queue after someone answered a check
+        # of it: never hand it to them as if it were new.
         row = self._one(
             "SELECT q.id FROM queries q JOIN sessions s ON s.run_id = q.run_id AND s.session = q.session"
-            " WHERE q.run_id = ? AND q.status = 'pending' AND s.closed_at IS NULL"
+            " WHERE q.run_id = ? AND q.status = 'pending' AND s.closed_at IS NULL AND q.copy_of IS NULL"
+            " AND NOT EXISTS (SELECT 1 FROM queries c JOIN labels l ON l.query_id = c.id"
+            " WHERE c.copy_of = q.id AND l.annotator = ? AND l.undone_at IS NULL)"
             " ORDER BY q.session, q.score DESC, q.id LIMIT 1",
-            [run_id],
+            [run_id, annotator],
         )
         return None if row is None else int(row[0])
 
-    def _lease(self, query_id: int, holder: str, now: float, lease_seconds: float) -> None:
+    def _lease(
+        self, query_id: int, holder: str, now: float, lease_seconds: float, annotator: str | None = None
+    ) -> None:
         # Renewing keeps `leased_at`: a label's `seconds` counts from when the pair was first shown.
         self._write(
-            "INSERT INTO leases (query_id, holder, leased_at, expires_at) VALUES (?, ?, ?, ?)"
-            " ON CONFLICT (query_id) DO UPDATE SET expires_at = excluded.expires_at",
-            [query_id, holder, now, now + lease_seconds],
+            "INSERT INTO leases (query_id, holder, leased_at, expires_at, annotator) VALUES (?, ?, ?, ?, ?)"
+            " ON CONFLICT (query_id) DO UPDATE SET expires_at = excluded.expires_at,"
+            " annotator = coalesce(excluded.annotator, annotator)",
+            [query_id, holder, now, now + lease_seconds, annotator],
         )
         self._write("UPDATE queries SET status = 'leased' WHERE id = ?", [query_id])
 
@@ -666,7 +690,7 @@ class Store:
         now = time.time()
         with self.transaction():
             row = self._one(
-                "SELECT l.id, l.query_id, q.run_id, q.session, s.closed_at FROM labels l"
+                "SELECT l.id, l.query_id, l.annotator, q.run_id, q.session, s.closed_at FROM labels l"
                 " JOIN queries q ON q.id = l.query_id"
                 " JOIN sessions s ON s.run_id = q.run_id AND s.session = q.session"
                 " WHERE l.holder = ? AND l.undone_at IS NULL ORDER BY l.id DESC LIMIT 1",
@@ -679,16 +703,23 @@ class Store:
                     f"session {row['session']} of run {row['run_id']!r} is closed: its labels are final"
                 )
             self._write("UPDATE labels SET undone_at = ? WHERE id = ?", [_iso(now), row["id"]])
-            self._lease(row["query_id"], holder, now, lease_seconds)
+            self._lease(row["query_id"], holder, now, lease_seconds, row["annotator"])
             return self.get_query(row["query_id"])
 
-    def labelled_queries(self, run_id: str, session: int | None = None) -> list[LabelledQuery]:
-        """The run's answered queries with their labels, skips included, in the order answered."""
+    def labelled_queries(
+        self, run_id: str, session: int | None = None, checks: bool = False
+    ) -> list[LabelledQuery]:
+        """The run's answered queries with their labels, skips included, in the order answered.
+
+        `checks=True` includes the answered checks (pairs asked again, `rune.store.checks`): every
+        label there is. Without, each pair appears once, as the label budget counts it.
+        """
         rows = self._all(
             f"SELECT {_QUERY_COLUMNS}, l.choice, l.annotator, l.source, l.seconds,"
             " l.created_at AS labelled_at FROM labels l JOIN queries q ON q.id = l.query_id"
-            " WHERE q.run_id = ? AND l.undone_at IS NULL AND (? IS NULL OR q.session = ?) ORDER BY l.id",
-            [run_id, session, session],
+            " WHERE q.run_id = ? AND l.undone_at IS NULL AND (? IS NULL OR q.session = ?)"
+            " AND (? OR q.copy_of IS NULL) ORDER BY l.id",
+            [run_id, session, session, checks],
         )
         return [_to_labelled(row) for row in rows]
 
@@ -705,14 +736,92 @@ class Store:
         ]
 
     def count_labels(self, run_id: str) -> int:
-        """How many queries of the run have a label, skips included (the feedback spent)."""
+        """How many queries of the run have a label, skips included (the feedback spent; checks
+        are not counted)."""
         row = self._one(
             "SELECT count(*) FROM labels l JOIN queries q ON q.id = l.query_id"
-            " WHERE q.run_id = ? AND l.undone_at IS NULL",
+            " WHERE q.run_id = ? AND l.undone_at IS NULL AND q.copy_of IS NULL",
             [run_id],
         )
         assert row is not None
         return int(row[0])
+
+    # Checks of the labellers, and labellers excluded from training.
+
+    def plan_checks(self, plans: Mapping[int, CheckKind]) -> None:
+        """Plan a check for each of these original queries: `overlap` or `repeat`."""
+        with self.transaction():
+            for query_id, kind in plans.items():
+                if kind not in PLANNED_CHECKS:
+                    raise StoreError(f"a query plans an overlap or a repeat, not {kind!r}")
+                if (
+                    self._write(
+                        "UPDATE queries SET planned_check = ? WHERE id = ? AND copy_of IS NULL",
+                        [kind, query_id],
+                    ).rowcount
+                    == 0
+                ):
+                    raise StoreError(f"no original query {query_id} in {self.path} to plan a check for")
+
+    def set_truth(self, query_id: int, truth: float | None) -> None:
+        """Make an original query a gold pair whose true answer is `truth` (0 left, 1 right), or,
+        with None, an ordinary pair again. The truth is never shown to a labeller."""
+        if truth not in (None, 0.0, 1.0):
+            raise StoreError(f"a gold pair's truth is 0 (left better) or 1 (right better), not {truth}")
+        with self.transaction():
+            if (
+                self._write(
+                    "UPDATE queries SET truth = ?, planned_check = NULL WHERE id = ? AND copy_of IS NULL",
+                    [truth, query_id],
+                ).rowcount
+                == 0
+            ):
+                raise StoreError(f"no original query {query_id} in {self.path} to make a gold pair")
+
+    def gold_count(self, run_id: str) -> int:
+        """How many of the run's pairs are gold pairs."""
+        row = self._one("SELECT count(*) FROM queries WHERE run_id = ? AND truth IS NOT NULL", [run_id])
+        assert row is not None
+        return int(row[0])
+
+    def query_checks(self, run_id: str) -> dict[int, QueryCheck]:
+        """What each query of the run is to the checks, by query id."""
+        rows = self._all(
+            "SELECT q.id, q.copy_of, q.check_kind, q.planned_check, o.truth, q.segment0_id, o.segment0_id AS"
+            " original0 FROM queries q JOIN queries o ON o.id = coalesce(q.copy_of, q.id) WHERE q.run_id = ?",
+            [run_id],
+        )
+        return {
+            row["id"]: QueryCheck(
+                query_id=row["id"],
+                pair=row["copy_of"] if row["copy_of"] is not None else row["id"],
+                check=row["check_kind"] if row["check_kind"] in CHECK_KINDS else None,
+                planned=row["planned_check"] if row["planned_check"] in PLANNED_CHECKS else None,
+                truth=None if row["truth"] is None else float(row["truth"]),
+                swapped=row["segment0_id"] != row["original0"],
+            )
+            for row in rows
+        }
+
+    def set_excluded(self, run_id: str, annotator: str, excluded: bool) -> None:
+        """Exclude a labeller's labels from the run's reward training, or take them back in; the
+        labels stay in the store (and in exports, flagged)."""
+        name = _annotator(annotator)
+        with self.transaction():
+            self._require_run(run_id)
+            if excluded:
+                self._write(
+                    "INSERT INTO exclusions (run_id, annotator, excluded_at) VALUES (?, ?, ?)"
+                    " ON CONFLICT DO NOTHING",
+                    [run_id, name, _iso(time.time())],
+                )
+            else:
+                self._write("DELETE FROM exclusions WHERE run_id = ? AND annotator = ?", [run_id, name])
+
+    def excluded(self, run_id: str) -> frozenset[str]:
+        """The labellers whose labels the run's reward training leaves out."""
+        rows = self._all("SELECT annotator FROM exclusions WHERE run_id = ?", [run_id])
+        return frozenset(row[0] for row in rows)
 
     # Metrics and events.
 
