@@ -12,6 +12,7 @@ import tyro
 
 from rune.envs import Goals
 from rune.ppo import PPOConfig
+from rune.reliability import ReliabilityMode
 from rune.sac import SACConfig
 
 Method = Literal["rune", "pebble", "statent", "disagreement", "icm", "task-reward"]
@@ -86,6 +87,23 @@ class TrainConfig:
     """Who labels, and the scripted teacher's parameters."""
     feedback: int = 1000
     """Total label budget."""
+    crowd: tuple[str, ...] = ()
+    """Several scripted labellers sharing the budget instead of the one `--teacher`, each `PRESET`
+    or `PRESET:PARAM=VALUE,...` (PARAM one of beta, gamma, eps, skip, equal), for example
+    `--crowd oracle oracle mistake:eps=0.4`; each is named after its preset and place (`oracle-1`)."""
+    overlap: float = 0.0
+    """Share of the pairs asked that are also asked of a second labeller (an overlap check), to
+    measure how the labellers agree; checks never count against the label budget."""
+    repeat: float = 0.0
+    """Share of the pairs asked that are asked again of the same labeller a few labels later, sides
+    swapped (a repeat check), to measure how consistent each labeller is."""
+    gold: int = 0
+    """Gold pairs: this many of the first pairs with a clear true answer (the true reward) are asked
+    of every labeller once, to measure them against the truth; never revealed on the page."""
+    reliability: ReliabilityMode = "off"
+    """How reward training uses each labeller's estimated reliability (`rune.reliability`): `off`,
+    `weight` (each label weighted by its labeller's information, (1 - 2 eps)^2) or `model` (each
+    label modelled as Bradley-Terry answered wrongly with its labeller's probability eps)."""
     preset: Preset = "none"
     """`paper`: the RUNE paper's run script for the task, from the one of the nearest label budget,
     sets `--steps`, `--session-size`, `--session-interval`, `--unsup-steps` (`--ppo.unsup-steps`),
@@ -273,6 +291,11 @@ def advice(config: TrainConfig) -> list[str]:
             f"(about step {last_ask}): policy-aligned queries and hybrid replay draw from the whole "
             f"buffer in this run; fewer --aligned-episodes keep them on the policy's recent behaviour"
         )
+    if config.overlap > 0 and not config.teacher.human and len(config.crowd) < 2:
+        notes.append(
+            f"--overlap {config.overlap} asks pairs of a second labeller, and this run has one scripted "
+            "labeller: no overlap is asked; name two or more with --crowd"
+        )
     return notes
 
 
@@ -307,6 +330,7 @@ def validate(config: TrainConfig) -> None:
     if config.schedule == "continuous":
         _validate_continuous(config)
     _validate_fewer_labels(config)
+    _validate_checks(config)
     if config.algo == "sac" and config.seed_steps < config.sac.sizes.batch_size:
         raise ConfigError(f"--seed-steps must be at least the SAC batch size ({config.sac.sizes.batch_size})")
     if config.algo == "ppo":
@@ -354,6 +378,22 @@ def _validate_fewer_labels(config: TrainConfig) -> None:
         raise ConfigError(f"--pseudo-threshold must lie in (0.5, 1], got {config.pseudo_threshold}")
     if config.pseudo_weight < 0:
         raise ConfigError(f"--pseudo-weight must not be negative, got {config.pseudo_weight}")
+
+
+def _validate_checks(config: TrainConfig) -> None:
+    """The checks of the several-labeller options."""
+    for name, share in {"overlap": config.overlap, "repeat": config.repeat}.items():
+        if not 0 <= share <= 1:
+            raise ConfigError(f"--{name} must lie in [0, 1], got {share}")
+    if config.overlap + config.repeat > 1:
+        raise ConfigError(
+            f"--overlap {config.overlap} and --repeat {config.repeat} add up to more than 1: a pair is "
+            "checked once at most"
+        )
+    if config.gold < 0:
+        raise ConfigError(f"--gold must not be negative, got {config.gold}")
+    if config.crowd and config.teacher.human:
+        raise ConfigError("--crowd names scripted labellers: leave out --teacher human, or --crowd")
 
 
 def _validate_continuous(config: TrainConfig) -> None:

@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rune import metrics
+from rune import crowd, metrics
 from rune.buffer import ReplayBuffer
 from rune.config import TrainConfig
 from rune.reward_model import PseudoLabels, RewardEnsemble, RewardTrainStats, TemporalCrop, TrainingPairs
@@ -42,6 +42,9 @@ class FeedbackLoop:
         self.config, self.store, self.run_id = config, store, run_id
         self.ensemble, self.rng, self.labeller = ensemble, rng, labeller
         self._segments: dict[int, Segment] = {}
+        self._checks_rng = np.random.default_rng([config.seed, crowd.ESTIMATE_SEED])
+        """Draws the overlap and repeat plans, apart from `rng`: checks never change which pairs
+        are asked."""
         self._unlabelled: list[CandidatePairs] = []
         """`--pseudo-labels`' pool, in memory only: it is never stored, so no export can hold a
         pseudo-label (a resumed run starts a new pool)."""
@@ -71,16 +74,20 @@ class FeedbackLoop:
         chosen = selector.select(candidates, n, self.ensemble, self.rng)
         if c.pseudo_labels:
             self._draw_unlabelled(buffer, starts, c.pseudo_pool * len(chosen.indices))
-        rows = []
+        rows, true_returns = [], []
         for i, score, mean_pref, disagreement in zip(
             chosen.indices, chosen.scores, chosen.mean_pref, chosen.disagreement, strict=True
         ):
-            ids = [
-                self.store.add_segment(self.run_id, buffer.segment(int(start), c.segment_length))
-                for start in (candidates.starts0[i], candidates.starts1[i])
-            ]
+            pair_starts = (candidates.starts0[i], candidates.starts1[i])
+            segments = [buffer.segment(int(start), c.segment_length) for start in pair_starts]
+            ids = [self.store.add_segment(self.run_id, segment) for segment in segments]
             rows.append((ids[0], ids[1], float(score), float(mean_pref), float(disagreement)))
-        return self.store.add_queries(self.run_id, session, rows)
+            true_returns.append((segments[0].true_return, segments[1].true_return))
+        query_ids = self.store.add_queries(self.run_id, session, rows)
+        crowd.plan_checks(
+            self.store, self.run_id, query_ids, true_returns, c.overlap, c.repeat, c.gold, self._checks_rng
+        )
+        return query_ids
 
     def _draw_unlabelled(self, buffer: ReplayBuffer, starts: np.ndarray, n: int) -> None:
         """Add `n` uniform pairs of the query window to the unlabelled pool (SURF: 10 per query)."""
@@ -126,13 +133,22 @@ class FeedbackLoop:
         return True
 
     def dataset(self) -> TrainingPairs | None:
-        """Every non-skip label of the run so far, as a training set (None before the first)."""
-        pairs = self.store.answered_pairs(self.run_id)
-        if not pairs:
+        """Every label of the run so far that training uses, as a training set (None before the
+        first): `training_set`'s pairs."""
+        found = self.training_set()
+        return None if found is None else found[0]
+
+    def training_set(self) -> tuple[TrainingPairs, crowd.TrainingLabels] | None:
+        """Every label of the run so far that training uses (no skips, checks included, excluded
+        labellers left out), as a training set, with each label's reliability (None before the
+        first)."""
+        labels = crowd.training_labels(self.store, self.run_id, self.config.reliability)
+        if not labels.labelled:
             return None
-        left = [self._segment(p.segment0_id) for p in pairs]
-        right = [self._segment(p.segment1_id) for p in pairs]
-        return TrainingPairs.from_pairs(left, right, [p.label for p in pairs])
+        left = [self._segment(item.query.segment0_id) for item in labels.labelled]
+        right = [self._segment(item.query.segment1_id) for item in labels.labelled]
+        values = [item.label.value for item in labels.labelled]
+        return TrainingPairs.from_pairs(left, right, values), labels  # type: ignore[arg-type]
 
     def _segment(self, segment_id: int) -> Segment:
         if segment_id not in self._segments:
@@ -142,16 +158,22 @@ class FeedbackLoop:
     def train_reward(self, trained: int = 0) -> RewardTrainStats | None:
         """Fit the ensemble on all labels so far (None when there are none yet).
 
+        The stats' `n_labels` is the label budget's count the training covered (originals, skips left
+        out, excluded labellers' counted), which the schedule compares with `labels_used`; the
+        training set differs from it by the checks and the excluded labels.
+
         Args:
-            trained: How many of the run's labels, in the order answered, the current model was
-                trained on (0: it is untrained). It is first scored on the ones after those, which
-                it has never seen: the prequential accuracy.
+            trained: How many of the run's budget labels, in the order answered, the current
+                model was trained on (0: it is untrained). It is first scored on the labels after
+                those, which it has never seen: the prequential accuracy.
         """
-        data = self.dataset()
-        if data is None:
+        found = self.training_set()
+        if found is None:
             return None
+        data, labels = found
         prequential = None
-        new = data.take(np.arange(trained, len(data))) if 0 < trained < len(data) else None
+        later = np.flatnonzero(labels.budget_index > trained)
+        new = data.take(later) if trained > 0 and len(later) else None
         if new is not None:
             accuracy = self.ensemble.accuracy(new)
             prequential = None if np.isnan(accuracy) else accuracy
@@ -164,7 +186,10 @@ class FeedbackLoop:
             rng=self.rng,
             crop=TemporalCrop(c.crop_steps) if c.augment == "crop" else None,
             unlabelled=self.unlabelled(),
+            eps=labels.eps,
+            weight=labels.weight,
         )
+        stats = dataclasses.replace(stats, n_labels=labels.budget_labels)
         if prequential is None:
             return stats
         assert new is not None

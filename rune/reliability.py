@@ -32,14 +32,11 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Collection, Iterable, Sequence
-from typing import Literal, get_args
+from typing import Literal
 
 import numpy as np
 
-CheckKind = Literal["overlap", "repeat", "gold"]
-"""Why a pair was asked again: to a second labeller, to the same one later, or as a gold pair."""
-
-CHECK_KINDS: tuple[CheckKind, ...] = get_args(CheckKind)
+from rune.store.records import CHECK_KINDS, CheckKind
 
 ReliabilityMode = Literal["off", "weight", "model"]
 """How reward training uses the estimates: not at all, weighting each label by its labeller's

@@ -120,19 +120,41 @@ def preference_probability(returns0: torch.Tensor, returns1: torch.Tensor) -> to
     return torch.sigmoid(returns1 - returns0)
 
 
-def bradley_terry_loss(returns0: torch.Tensor, returns1: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+def bradley_terry_loss(
+    returns0: torch.Tensor,
+    returns1: torch.Tensor,
+    labels: torch.Tensor,
+    eps: torch.Tensor | None = None,
+    weight: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Cross-entropy of the Bradley-Terry preference against soft labels, averaged over the last axis.
 
     Args:
         returns0: Predicted returns of the left segments, (..., N).
         returns1: Predicted returns of the right segments, (..., N).
         labels: P[segment 1 preferred] per pair, broadcastable to (..., N); 0.5 for `equal`.
+        eps: Per pair, the chance its labeller answers wrongly (`rune.reliability`), in [0, 0.5];
+            the label is then modelled as P = eps + (1 - 2 eps) * sigmoid(returns1 - returns0),
+            Bradley-Terry mixed with a uniform answer at weight 2 eps. None: plain Bradley-Terry.
+        weight: Per pair, the weight of its loss. None: all alike.
 
     Returns:
         The mean loss over pairs, shape (...): one value per ensemble member for (M, N) returns.
     """
     logits = returns1 - returns0
-    return F.binary_cross_entropy_with_logits(logits, labels.expand_as(logits), reduction="none").mean(-1)
+    labels = labels.expand_as(logits)
+    if eps is None:
+        loss = F.binary_cross_entropy_with_logits(logits, labels, reduction="none")
+    else:
+        # log P and log(1 - P) as log-sum-exps, exact down to eps = 0 (log 0 = -inf drops out).
+        eps = eps.clamp(0.0, 0.5).expand_as(logits)
+        log_eps, log_signal = torch.log(eps), torch.log1p(-2.0 * eps)
+        log_right = torch.logaddexp(log_eps, log_signal + F.logsigmoid(logits))
+        log_left = torch.logaddexp(log_eps, log_signal + F.logsigmoid(-logits))
+        loss = -(labels * log_right + (1.0 - labels) * log_left)
+    if weight is not None:
+        loss = loss * weight
+    return loss.mean(-1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -217,6 +239,14 @@ def pseudo_label_loss(
     logits = trained_returns[1] - trained_returns[0]
     loss = F.binary_cross_entropy_with_logits(logits, hard, reduction="none")
     return (loss * mask).mean(-1), mask.mean(-1)
+
+
+def _per_pair(name: str, values: np.ndarray, n: int) -> np.ndarray:
+    """`values` checked to be one finite, non-negative number per labelled pair."""
+    values = np.asarray(values, np.float32)
+    if values.shape != (n,) or not np.all(np.isfinite(values)) or np.any(values < 0):
+        raise ValueError(f"{name} must hold one finite, non-negative number per labelled pair ({n})")
+    return values
 
 
 def member_permutations(n_members: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -314,6 +344,10 @@ class _Extras:
     pseudo: PseudoLabels | None
     pool: _Pairs | None
     rng: np.random.Generator
+    eps: torch.Tensor | None = None
+    """Each labelled pair's chance of a wrong label, (N,), for the noisy Bradley-Terry loss."""
+    weight: torch.Tensor | None = None
+    """Each labelled pair's loss weight, (N,)."""
 
     def crop_mask(
         self, ensemble: RewardEnsemble, shape: tuple[int, ...], pairs: _Pairs
@@ -441,6 +475,8 @@ class RewardEnsemble:
         rng: np.random.Generator,
         crop: TemporalCrop | None = None,
         unlabelled: PseudoLabels | None = None,
+        eps: np.ndarray | None = None,
+        weight: np.ndarray | None = None,
     ) -> RewardTrainStats:
         """Fit every member to the labelled set, each member with its own shuffling of it.
 
@@ -454,6 +490,9 @@ class RewardEnsemble:
                 unlabelled pairs).
             crop: Train on temporal crops of the pairs (SURF); None trains on whole segments.
             unlabelled: Pairs to pseudo-label (SURF); None or empty: labelled pairs only.
+            eps: Per labelled pair, its labeller's chance of a wrong answer (`--reliability
+                model`): the loss models the label as Bradley-Terry flipped that often.
+            weight: Per labelled pair, its loss weight (`--reliability weight`).
         """
         n = len(dataset.label)
         if n == 0:
@@ -466,6 +505,8 @@ class RewardEnsemble:
             pseudo=pool,
             pool=None if pool is None else _Pairs.of(self, pool.obs0, pool.act0, pool.obs1, pool.act1),
             rng=rng,
+            eps=None if eps is None else self._tensor(_per_pair("eps", eps, n)),
+            weight=None if weight is None else self._tensor(_per_pair("weight", weight, n)),
         )
         loss, accuracy = np.full(self.n_members, np.nan), np.full(self.n_members, np.nan)
         confident = np.full(self.n_members, np.nan)
@@ -500,7 +541,13 @@ class RewardEnsemble:
                 pairs.obs[index], pairs.act[index], extra.crop_mask(self, index.shape, pairs)
             )
             returns0, returns1, target = returns[..., 0], returns[..., 1], labels[index]
-            member_loss = bradley_terry_loss(returns0, returns1, target)
+            member_loss = bradley_terry_loss(
+                returns0,
+                returns1,
+                target,
+                None if extra.eps is None else extra.eps[index],
+                None if extra.weight is None else extra.weight[index],
+            )
             total = member_loss.sum()
             if extra.pool is not None and extra.pseudo is not None:
                 pseudo_loss, confident_share = self._pseudo_loss(extra, index.shape[1])

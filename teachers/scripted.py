@@ -211,12 +211,55 @@ def run_labeller(
     """
     recent = [metric.value for metric in store.metrics(run_id, RETURN_METRIC)]
     given = 0
-    while max_labels is None or given < max_labels:
-        query = store.claim_next(run_id, holder, lease_seconds)
-        if query is None:
-            break
-        left, right = store.get_segment(query.segment0_id), store.get_segment(query.segment1_id)
-        choice = teacher.choose(left.true_reward, right.true_reward, teacher.margin(recent, left.length))
-        store.submit_label(query.id, holder, choice, annotator=teacher.name, source="scripted")
+    while (max_labels is None or given < max_labels) and answer_one(
+        store, run_id, teacher, holder, recent, lease_seconds
+    ):
         given += 1
     return given
+
+
+def answer_one(
+    store: Store,
+    run_id: str,
+    teacher: Teacher,
+    holder: str,
+    recent_returns: Sequence[float],
+    lease_seconds: float = DEFAULT_LEASE_SECONDS,
+) -> bool:
+    """Claim one query as `teacher` (checks due to it included) and answer it; False if none waits."""
+    query = store.claim_next(run_id, holder, lease_seconds, annotator=teacher.name)
+    if query is None:
+        return False
+    left, right = store.get_segment(query.segment0_id), store.get_segment(query.segment1_id)
+    margin = teacher.margin(recent_returns, left.length)
+    choice = teacher.choose(left.true_reward, right.true_reward, margin)
+    store.submit_label(query.id, holder, choice, annotator=teacher.name, source="scripted")
+    return True
+
+
+def run_crowd(
+    store: Store,
+    run_id: str,
+    teachers: Sequence[Teacher],
+    rng: np.random.Generator,
+    lease_seconds: float = DEFAULT_LEASE_SECONDS,
+) -> int:
+    """Answer the run's waiting queries with several teachers, as several people would share them.
+
+    Round after round, each teacher (in an order drawn anew every round) claims and answers one
+    query, checks due to it first, until a whole round finds nothing: the pairs are shared about
+    evenly, and an overlap or a repeat reaches its labeller as soon as it is due.
+
+    Returns:
+        The number of labels given.
+    """
+    recent = [metric.value for metric in store.metrics(run_id, RETURN_METRIC)]
+    given = 0
+    while True:
+        answered = 0
+        for i in rng.permutation(len(teachers)):
+            teacher = teachers[int(i)]
+            answered += answer_one(store, run_id, teacher, f"teacher:{teacher.name}", recent, lease_seconds)
+        if answered == 0:
+            return given
+        given += answered
