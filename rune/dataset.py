@@ -22,6 +22,17 @@ The format follows the file name (the contract is in DESIGN.md):
   the `DatasetMeta` as JSON under the key `rune` (task, segment length, run id, schema version,
   created at). Written and read through pyarrow.
 
+Exports of a run carry, per label, the check it answered and its labeller's reliability
+(`rune.reliability`): `check` (`overlap`, `repeat`, `gold`, or null/"" for a pair's first asking),
+`copy_of` (the query a check asks again; JSONL and Parquet), `gold_label` (a gold pair's truth as
+P[segment 1 preferred]; JSONL and Parquet), `annotator_eps`, `annotator_eps_low`,
+`annotator_eps_high` (the labeller's estimated share of wrong answers and its 90% interval),
+`annotator_weight` (their weight under `--reliability weight`) and
+`annotator_excluded` (the operator excluded their labels from training; they are exported all the
+same). NPZ holds `check`, the four `annotator_*` numbers and `annotator_excluded` as arrays beside
+the contract's.
+`rune fit-reward` leaves out the labels flagged `annotator_excluded`.
+
 Neither format holds physics or task states, so an imported run's segments cannot be re-rendered:
 their `physics` has zero columns and their task state is empty (`task_index` -1). They train a
 reward model exactly as the originals do.
@@ -45,8 +56,10 @@ from typing import IO, Any, cast
 
 import numpy as np
 
+from rune.crowd import estimate_run
 from rune.files import atomic_write
-from rune.store import NewQuery, Run, Store, StoreError, store_path
+from rune.reliability import LabellerReliability
+from rune.store import NewQuery, QueryCheck, Run, Store, StoreError, store_path
 from rune.types import CHOICE_TO_LABEL, Choice, Label, Query, Segment, Source, TaskState
 
 DATASET_SCHEMA_VERSION = 1
@@ -64,6 +77,8 @@ _PARQUET_META_KEY = b"rune"
 """The Parquet file-metadata entry that holds the `DatasetMeta` as JSON."""
 _SEGMENT_COLUMNS = ("obs0", "act0", "obs1", "act1", "true_reward0", "true_reward1")
 """The JSONL fields that hold a segment's arrays (fixed-size list columns in Parquet)."""
+LABELLER_NUMBERS = ("annotator_eps", "annotator_eps_low", "annotator_eps_high", "annotator_weight")
+"""An export's per-label numbers about its labeller's reliability (`_labeller_fields`)."""
 _JSONL_KEYS = (
     "query_id", "session", "segment0_id", "segment1_id", "choice", "label", "annotator", "source",
     "created_at", "run_id", "task", "schema_version", "obs0", "act0", "obs1", "act1",
@@ -166,6 +181,9 @@ class _Pair:
     label: Label
     segment0: Segment
     segment1: Segment
+    labeller: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """What an export adds of the checks and the labeller's reliability (`_labeller_fields`);
+    empty for a record read from a file."""
 
 
 # Export.
@@ -222,11 +240,46 @@ def _pick_run(store: Store, run_id: str | None) -> Run:
 
 
 def _read_pairs(store: Store, run_id: str) -> list[_Pair]:
+    """Every live label of the run, checks included, with its check and its labeller's reliability."""
     segment = functools.cache(store.get_segment)  # a segment is often in several queries
+    checks = store.query_checks(run_id)
+    reliability = estimate_run(store, run_id)
     return [
-        _Pair(lq.query, lq.label, segment(lq.query.segment0_id), segment(lq.query.segment1_id))
-        for lq in store.labelled_queries(run_id)
+        _Pair(
+            lq.query,
+            lq.label,
+            segment(lq.query.segment0_id),
+            segment(lq.query.segment1_id),
+            _labeller_fields(checks[lq.query.id], reliability.get(lq.label.annotator)),
+        )
+        for lq in store.labelled_queries(run_id, checks=True)
     ]
+
+
+def _labeller_fields(check: QueryCheck, labeller: LabellerReliability | None) -> dict[str, Any]:
+    """A label's check and its labeller's estimated reliability, as an export's extra fields.
+
+    `check` is `overlap`, `repeat`, `gold` or None (the pair's first asking), `copy_of` the query
+    it asks again; `gold_label` the known truth as P[segment 1 preferred] on this record's sides
+    (a gold pair), else None; `annotator_eps` the labeller's estimated share of wrong answers with
+    its 90% interval (`_low`, `_high`), `annotator_weight` their label weight under `--reliability
+    weight`, `annotator_excluded` whether the operator excluded their labels from training.
+    """
+    truth = check.truth
+    if truth is not None and check.swapped:
+        truth = 1.0 - truth
+    estimate = (
+        [math.nan] * 4
+        if labeller is None
+        else [labeller.eps, labeller.eps_low, labeller.eps_high, labeller.weight]
+    )
+    return {
+        "check": check.check,
+        "copy_of": check.pair if check.check is not None else None,
+        "gold_label": truth,
+        **dict(zip(LABELLER_NUMBERS, (_finite(v) for v in estimate), strict=True)),
+        "annotator_excluded": labeller is not None and labeller.excluded,
+    }
 
 
 def _check_shapes(pairs: list[_Pair], what: str) -> None:
@@ -256,8 +309,18 @@ def _write_npz(pairs: list[_Pair], meta: DatasetMeta, out: Path) -> int:
         raise DatasetError(
             f"every label of run {meta.run_id!r} is a skip: nothing to train on (.jsonl keeps skips)"
         )
+    kept = [p.labeller for p in pairs if p.label.value is not None]
+    labeller = {
+        **{name: np.array([_number(k[name]) for k in kept], np.float32) for name in LABELLER_NUMBERS},
+        "check": np.array([k["check"] or "" for k in kept], np.str_),
+        "annotator_excluded": np.array([k["annotator_excluded"] for k in kept], bool),
+    }
     # Any: numpy's stubs mistake **arrays for its allow_pickle flag.
-    arrays: dict[str, Any] = {**dataset.arrays(), "meta": np.array(json.dumps(dataclasses.asdict(meta)))}
+    arrays: dict[str, Any] = {
+        **dataset.arrays(),
+        **labeller,
+        "meta": np.array(json.dumps(dataclasses.asdict(meta))),
+    }
     _write_atomically(out, lambda file: np.savez(file, **arrays))
     return len(dataset)
 
@@ -288,6 +351,7 @@ def _scalar_fields(pair: _Pair, meta: DatasetMeta) -> dict[str, Any]:
         "run_id": meta.run_id,
         "task": meta.task,
         "schema_version": meta.schema_version,
+        **pair.labeller,
     }
 
 
@@ -324,11 +388,12 @@ def _parquet_table(pairs: list[_Pair], meta: DatasetMeta) -> Any:
 
     records = [_scalar_fields(pair, meta) for pair in pairs]
     # Numbers that may be unknown (None) are float64, as JSON's are; ids and counts int64.
-    floats = ("label", "seconds", "score", "mean_pref", "disagreement", "true_return0", "true_return1")
-    arrays = {
-        name: pa.array([r[name] for r in records], type=pa.float64() if name in floats else None)
-        for name in records[0]
-    }
+    floats = (
+        "label", "seconds", "score", "mean_pref", "disagreement", "true_return0", "true_return1",
+        "gold_label", *LABELLER_NUMBERS,
+    )  # fmt: skip
+    types = {**dict.fromkeys(floats, pa.float64()), "copy_of": pa.int64(), "check": pa.string()}
+    arrays = {name: pa.array([r[name] for r in records], type=types.get(name)) for name in records[0]}
     for name in _SEGMENT_COLUMNS:  # obs0 is segment0.obs, true_reward1 is segment1.true_reward
         segments = [(p.segment0, p.segment1)[int(name[-1])] for p in pairs]
         arrays[name] = _fixed_size_lists(np.stack([getattr(s, name[:-1]) for s in segments]))
@@ -350,17 +415,31 @@ def _fixed_size_lists(array: np.ndarray) -> Any:
 # Loading.
 
 
-def load_dataset(path: Path) -> PreferenceDataset:
+def load_dataset(path: Path, drop_excluded: bool = False) -> PreferenceDataset:
     """Read a dataset written by `export_dataset` (either format) for offline reward training.
 
+    Args:
+        path: The file.
+        drop_excluded: Leave out the labels flagged `annotator_excluded` (the operator excluded
+            their labeller from training), as training in the run did.
+
     Raises:
-        DatasetError: The file is missing, of an unknown format, malformed, or from a newer rune.
+        DatasetError: The file is missing, of an unknown format, malformed, or from a newer rune,
+            or (with `drop_excluded`) every label in it is excluded.
     """
     path = _dataset_path(path)
     if path.suffix == ".npz":
-        return _read_npz(path)
-    meta, pairs = _read_parquet(path) if path.suffix == ".parquet" else _read_jsonl(path)
-    return _to_dataset(pairs, meta)
+        dataset, excluded = _read_npz(path)
+    else:
+        meta, pairs = _read_parquet(path) if path.suffix == ".parquet" else _read_jsonl(path)
+        dataset = _to_dataset(pairs, meta)
+        excluded = np.array([p.labeller.get("annotator_excluded") is True for p in pairs], bool)
+        excluded = excluded[np.array([p.label.value is not None for p in pairs], bool)]
+    if not drop_excluded or not excluded.any():
+        return dataset
+    if excluded.all():
+        raise DatasetError(f"every label in {path} is of an excluded labeller: nothing is left to train on")
+    return dataset.take(np.flatnonzero(~excluded))
 
 
 def _dataset_path(path: Path) -> Path:
@@ -422,7 +501,8 @@ def _malformed(where: str, error: Exception) -> DatasetError:
 _NPZ_ERRORS = (OSError, EOFError, zipfile.BadZipFile, KeyError, TypeError, ValueError, IndexError)
 
 
-def _read_npz(path: Path) -> PreferenceDataset:
+def _read_npz(path: Path) -> tuple[PreferenceDataset, np.ndarray]:
+    """The file's dataset, and which of its labels are of an excluded labeller, (N,) bool."""
     try:
         # An .npz is a zip archive; anything else would reach np.load's pickle and .npy paths.
         if not zipfile.is_zipfile(path):
@@ -443,7 +523,7 @@ def _read_npz(path: Path) -> PreferenceDataset:
             annotator=np.asarray(arrays["annotator"], np.str_),
             source=np.asarray(arrays["source"], np.str_),
             meta=meta,
-        )
+        ), np.asarray(arrays.get("annotator_excluded", np.zeros(len(arrays["label"]), bool)), bool)
     except _NPZ_ERRORS as error:
         raise _malformed(str(path), error) from None
 
@@ -625,7 +705,8 @@ def _jsonl_pair(record: dict[str, Any]) -> _Pair:
         created_at=str(record["created_at"]),
         seconds=_bounded(record, "seconds"),
     )
-    return _Pair(query, label, segment(0), segment(1))
+    excluded = {"annotator_excluded": record.get("annotator_excluded") is True}
+    return _Pair(query, label, segment(0), segment(1), excluded)
 
 
 def _npz_pair(dataset: PreferenceDataset, i: int) -> _Pair:
@@ -667,7 +748,7 @@ def _read_records(path: Path) -> tuple[DatasetMeta, list[_Pair]]:
         return _read_jsonl(path)
     if path.suffix == ".parquet":
         return _read_parquet(path)
-    dataset = _read_npz(path)
+    dataset, _ = _read_npz(path)
     try:
         pairs = [_npz_pair(dataset, i) for i in range(len(dataset))]
     except ValueError as error:

@@ -142,8 +142,9 @@ class RewardFileInfo:
 
 
 def fit_reward(args: FitRewardConfig) -> tuple[RewardEnsemble, FitResult]:
-    """Split, train and evaluate an ensemble on the dataset at `args.path`."""
-    data = load_dataset(args.path)
+    """Split, train and evaluate an ensemble on the dataset at `args.path` (the labels flagged
+    `annotator_excluded` left out, as the run left them out)."""
+    data = load_dataset(args.path, drop_excluded=True)
     rng = np.random.default_rng(args.seed)
     order = rng.permutation(len(data))
     n_holdout = round(args.holdout * len(data))
