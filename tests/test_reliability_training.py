@@ -79,7 +79,7 @@ def held_out_pairs(rng: np.random.Generator, n: int) -> tuple[TrainingPairs, np.
 def accuracy_after_training(store: Store, mode: ReliabilityMode, seed: int) -> float:
     """How often a tiny ensemble trained on the run's labels under `mode` ranks held-out pairs right."""
     labels = crowd.training_labels(store, RUN, mode)
-    segments = {}
+    segments: dict[int, Segment] = {}
     for item in labels.labelled:
         for sid in (item.query.segment0_id, item.query.segment1_id):
             segments.setdefault(sid, store.get_segment(sid))
