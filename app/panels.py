@@ -10,6 +10,7 @@ import viser
 import viser.uplot
 
 from app.clips import EvalClip, eval_clip_html
+from app.labellers import LabellersView
 from app.messages import plain
 from app.runs import METHODS, FormError, new_run_config
 from app.stats import Curve, RunSnapshot, pace_text, percent
@@ -167,7 +168,7 @@ class ProgressView:
 
 
 class ControlsView:
-    """The Run tab: the trainer's state, pause and resume, downloads, and a new run."""
+    """The Run tab: the trainer's state, pause and resume, downloads, the labellers, and a new run."""
 
     def __init__(self, client: viser.ClientHandle, app: App) -> None:
         self.client, self.app = client, app
@@ -184,6 +185,7 @@ class ControlsView:
             for suffix in (".npz", ".jsonl"):
                 button = gui.add_button(f"Download {suffix[1:].upper()}", icon=viser.Icon.DOWNLOAD)
                 button.on_click(self._download_handler(suffix))
+        self._labellers = LabellersView(gui, lambda: (app.active.store, app.active.run_id), app.problems)
         self._build_new_run_form(gui)
 
     def _build_new_run_form(self, gui: viser.GuiApi) -> None:
@@ -254,3 +256,4 @@ class ControlsView:
         running = snapshot.exists and snapshot.status in ("created", "running", "paused") and trainer.alive
         self._pause.visible = running and not paused
         self._continue.visible = running and paused
+        self._labellers.render(snapshot.labellers)

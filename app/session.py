@@ -374,7 +374,9 @@ class LabellingSession:
             self._step_away()
             return
         try:
-            self._current = self._run.store.claim_next(self._run.run_id, self.holder, left)
+            self._current = self._run.store.claim_next(
+                self._run.run_id, self.holder, left, annotator=self._annotator
+            )
         except StoreError as error:
             self._trouble("Cannot fetch a pair", error)
         if self._current is not None:

@@ -14,6 +14,8 @@ from collections.abc import Callable, Iterable, Mapping
 import numpy as np
 
 from rune import metrics
+from rune.crowd import RunEstimates
+from rune.reliability import Estimate
 from rune.rundir import config_from_record
 from rune.schedule import Schedule
 from rune.store import LabelledQuery, Metric, Store, StoreError
@@ -229,6 +231,8 @@ class RunSnapshot:
     """Its accuracy on each training's new labels, measured before it trained on them."""
     agreement: Mapping[str, Agreement] = dataclasses.field(default_factory=dict)
     """Each annotator's agreement with the oracle."""
+    labellers: Estimate | None = None
+    """Each labeller's estimated reliability (`rune.reliability`); None before the first label."""
 
     @property
     def budget_spent(self) -> bool:
@@ -246,6 +250,7 @@ class SnapshotReader:
         self._phase: str | None = None
         self._phase_since = ""
         """When the latest phase began (ISO 8601), so the step rate is measured within it."""
+        self._estimates = RunEstimates(store, run_id)
 
     def _true_return(self, segment_id: int) -> float:
         if segment_id not in self._returns:
@@ -303,6 +308,7 @@ class SnapshotReader:
             reward_accuracy=Curve.of(self.store.metrics(self.run_id, REWARD_ACCURACY_METRIC)),
             reward_prequential=Curve.of(self.store.metrics(self.run_id, metrics.REWARD_PREQUENTIAL_ACCURACY)),
             agreement=self._agreement(labelled),
+            labellers=self._estimates.read(),
         )
 
     def _agreement(self, labelled: list[LabelledQuery]) -> dict[str, Agreement]:

@@ -119,6 +119,26 @@ def estimate_run(store: Store, run_id: str) -> Estimate:
     return estimate(records, rng, excluded=store.excluded(run_id))
 
 
+class RunEstimates:
+    """A run's reliability estimate for a reader that asks often (the app's monitor): recomputed
+    only when the run's labels or exclusions have changed since the last call."""
+
+    def __init__(self, store: Store, run_id: str) -> None:
+        self.store, self.run_id = store, run_id
+        self._key: tuple[int, int, frozenset[str]] | None = None
+        self._estimate: Estimate | None = None
+
+    def read(self) -> Estimate | None:
+        """The estimate as the labels stand now; None before the first label."""
+        labelled = self.store.labelled_queries(self.run_id, checks=True)
+        last = labelled[-1].query.id if labelled else 0
+        key = (len(labelled), last, self.store.excluded(self.run_id))
+        if key != self._key:
+            self._key = key
+            self._estimate = estimate_run(self.store, self.run_id) if labelled else None
+        return self._estimate
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainingLabels:
     """The labels reward training uses, in the order given, with what each labeller's is worth."""
