@@ -6,7 +6,7 @@ recomputed only when a label or an exclusion changed), and each operator's tab d
 themselves and with gold pairs, the estimated reliability with its 90% interval, the median
 seconds per pair, and a checkbox that keeps their labels in training or leaves them out (they
 stay in the store and in exports, flagged). A labeller whose interval lies wholly below
-`CAREFUL_ENOUGH` is pointed out.
+`CAREFUL_ENOUGH` is pointed out, and one more often wrong than a coin as answering reversed.
 """
 
 from __future__ import annotations
@@ -49,6 +49,8 @@ def labeller_text(entry: LabellerReliability) -> str:
     """One labeller's lines of the Run tab, as markdown."""
     low, high = 1.0 - entry.eps_high, 1.0 - entry.eps_low
     flag = " — **answers look careless**" if careless(entry) else ""
+    if entry.eps_low > 0.5:  # more often wrong than a coin: the opposite answer, on purpose or not
+        flag = " — **answers look reversed: was the question misread?**"
     out = " — *left out of training*" if entry.excluded else ""
     return (
         f"**{plain(entry.annotator)}**{flag}{out}  \n"

@@ -2,8 +2,9 @@
 
 The model is B-Pref's `mistake` teacher, Dawid and Skene's "one-coin" model: each labeller `a`
 answers each decisive question (left or right) wrongly with probability `eps_a`, independently of
-the pair and of everyone else. `eps = 0` is a perfect labeller and `eps = 0.5` one answering at
-random; a labeller who answers at random a share `rho` of the time has `eps = rho / 2`. Answered
+the pair and of everyone else. `eps = 0` is a perfect labeller, `eps = 0.5` one answering at
+random, and `eps` near 1 one who answers the opposite (who misread the question); a labeller who
+answers at random a share `rho` of the time has `eps = rho / 2`. Answered
 this way, P[right] = eps + (1 - 2 eps) * P_BT[right]: the flip model and the mixture of
 Bradley-Terry and a uniform answer at weight `2 eps` are one and the same (`rune.reward_model`
 trains with it under `--reliability model`).
@@ -20,11 +21,13 @@ The truth is unknown, so `eps` is learnt from what the answers share:
 The posterior over every rater's `eps` and every pair's true preference is sampled by Gibbs
 sampling (numpy only): given the true preferences each `eps` has a Beta posterior, and given the
 `eps`s each pair's truth is a coin whose log-odds sum the raters' votes, each weighted by
-log((1 - eps) / eps). `eps` is kept in [0, 0.5] (a draw above 0.5 is folded back, 1 - eps),
-which settles the model's one symmetry (everyone wrong about everything). A pair answered once
-tells nothing about anyone and is left out. Without overlap or gold, a labeller is
-compared with the model alone, and the split of their disagreement between the two rests on
-the prior: the interval stays wide, as it should.
+log((1 - eps) / eps). The model has one symmetry, everyone wrong about everything (every `eps`
+mirrored to `1 - eps`, every truth flipped); the prior, which puts most of its weight below 0.5,
+and a chain that starts from every rater at the prior's mean keep it in the mode where most
+raters are better than a coin, so a lone labeller who answers the opposite shows as `eps` near 1.
+A pair answered once tells nothing about anyone and is left out. Without overlap or gold, a
+labeller is compared with the model alone, and the split of their disagreement between the two
+rests on the prior: the interval stays wide, as it should.
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ MODEL_MARGIN = 0.1
 """The model's prediction counts as an answer only where it leaves P[right] 0.5 by at least this."""
 
 PRIOR = (1.0, 3.0)
-"""Beta prior on every rater's `eps` (mean 0.25, nearly flat over [0, 0.5])."""
+"""Beta prior on every rater's `eps`: mean 0.25, seven eighths of its weight below 0.5."""
 
 INTERVAL = 0.9
 """Probability inside the reported credible interval."""
@@ -133,8 +136,10 @@ class LabellerReliability:
     eps_high: float
     """Upper end of it."""
     weight: float
-    """Posterior mean of `(1 - 2 eps)^2`: the information a label carries relative to a perfect
-    labeller's, the weight `--reliability weight` gives it."""
+    """Posterior mean of `(1 - 2 eps)^2` where eps < 0.5, else 0: the information a label carries
+    relative to a perfect labeller's, the weight `--reliability weight` gives it. A labeller who
+    answers the opposite carries information too, but only the flip of `--reliability model`
+    uses it; a weight would teach their labels as given."""
     median_seconds: float
     """Median time taken per answer; NaN if unknown."""
     excluded: bool = False
@@ -234,14 +239,13 @@ def gibbs_eps(obs: Observations, rng: np.random.Generator, sweeps: int = SWEEPS)
     draws = np.empty((max(0, sweeps - BURN_IN), n_raters))
     answered = np.bincount(obs.rater, minlength=n_raters).astype(np.float64)
     for sweep in range(sweeps):
-        clipped = np.clip(eps, 1e-4, 0.5)
+        clipped = np.clip(eps, 1e-4, 1.0 - 1e-4)
         vote = np.log1p(-clipped) - np.log(clipped)
         log_odds = np.bincount(obs.pair, np.where(obs.right, vote[obs.rater], -vote[obs.rater]), n_pairs)
         truth = rng.random(n_pairs) < 0.5 * (1.0 + np.tanh(0.5 * log_odds))  # sigmoid
         truth[known] = obs.truth[known] == 1
         wrong = np.bincount(obs.rater, obs.right != truth[obs.pair], n_raters)
-        draw = rng.beta(a + wrong, b + answered - wrong)
-        eps = np.minimum(draw, 1.0 - draw)
+        eps = rng.beta(a + wrong, b + answered - wrong)
         if sweep >= BURN_IN:
             draws[sweep - BURN_IN] = eps
     return draws
@@ -318,7 +322,7 @@ def estimate(
                 eps=float(draws[:, i].mean()),
                 eps_low=float(low[i]),
                 eps_high=float(high[i]),
-                weight=float(np.mean((1.0 - 2.0 * draws[:, i]) ** 2)),
+                weight=float(np.mean(np.where(draws[:, i] < 0.5, (1.0 - 2.0 * draws[:, i]) ** 2, 0.0))),
                 median_seconds=float(np.median(seconds)) if seconds else math.nan,
                 excluded=name in excluded,
             )

@@ -96,6 +96,16 @@ def test_coverage_over_many_simulations_is_near_the_nominal_level() -> None:
     assert 0.78 <= covered / total <= 0.99, covered / total
 
 
+def test_a_labeller_who_answers_the_opposite_shows_as_eps_near_1_and_gets_no_weight() -> None:
+    rng = np.random.default_rng(6)
+    records = simulate({"ada": 0.05, "bo": 0.1, "zed": 0.9}, 600, rng, overlap=0.15)
+    result = estimate(records, np.random.default_rng(6))
+    zed, ada = result.get("zed"), result.get("ada")
+    assert zed is not None and ada is not None
+    assert zed.eps_low > 0.75 and zed.weight < 0.05
+    assert ada.eps_high < 0.2
+
+
 def test_gold_alone_pins_a_labeller_without_overlap_or_model() -> None:
     rng = np.random.default_rng(3)
     records = simulate({"ada": 0.3}, 200, rng, overlap=0, repeat=0, gold=200, model_confident=0)
