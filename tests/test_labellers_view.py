@@ -25,9 +25,7 @@ CAREFUL = LabellerReliability(
 
 def test_a_careful_labeller_is_listed_with_every_measure_and_not_flagged() -> None:
     text = labeller_text(CAREFUL)
-    assert (
-        "ada &lt;b&gt;" in text or "ada \\<b\\>" in text or "<b>" not in text
-    )  # shown as typed, never as HTML
+    assert text.startswith("**ada \\<b\\>**")  # the name as typed, never as HTML
     assert "40 labels · 4.2 s per pair (median)" in text
     assert "Reliability 95% (90% interval 88–99%)" in text
     assert "Agrees with others 9/10 (90%) · with self 2/2 (100%) · gold — · reward model 30/35 (86%)" in text
