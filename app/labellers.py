@@ -5,7 +5,8 @@ recomputed only when a label or an exclusion changed), and each operator's tab d
 `LabellersView`: per labeller the labels given, agreement with the others, with
 themselves and with gold pairs, the estimated reliability with its 90% interval, the median
 seconds per pair, and a checkbox that keeps their labels in training or leaves them out (they
-stay in the store and in exports, flagged). A labeller whose interval lies wholly below
+stay in the store and in exports, flagged). A form makes a pair whose answer the operator knows
+a gold pair (or an ordinary one again). A labeller whose interval lies wholly below
 `CAREFUL_ENOUGH` is pointed out, and one more often wrong than a coin as answering reversed.
 """
 
@@ -26,6 +27,12 @@ if TYPE_CHECKING:
 CAREFUL_ENOUGH = 0.8
 """Reliability (share of right answers) under which, with 95% certainty, a labeller is pointed out
 as careless: their interval's upper end lies below it."""
+
+GOLD_PAIR, GOLD_TRUTH, GOLD_BUTTON = "Gold pair #", "Its true answer", "Set the gold pair"
+"""The gold-pair form: a pair the operator knows the answer to is asked of every labeller once."""
+
+TRUTHS: dict[str, float | None] = {"Left is better": 0.0, "Right is better": 1.0, "Not a gold pair": None}
+"""The form's answers, as the store keeps a gold pair's truth."""
 
 USE_LABEL = "Train on {name}'s labels"
 """The exclusion switch's label (checked: the labels train the reward model)."""
@@ -92,6 +99,11 @@ class LabellersView:
         with self._folder:
             self._list = gui.add_markdown(labellers_text(None))
             self._message = gui.add_markdown("")
+            self._gold_pair = gui.add_number(
+                GOLD_PAIR, 1, min=1, step=1, hint="The number the labelling area shows as Pair #"
+            )
+            self._gold_truth = gui.add_dropdown(GOLD_TRUTH, tuple(TRUTHS), initial_value="Left is better")
+            gui.add_button(GOLD_BUTTON).on_click(lambda _: self._on_gold())
         self._switches: dict[str, viser.GuiCheckboxHandle] = {}
 
     def render(self, estimate: Estimate | None) -> None:
@@ -118,6 +130,23 @@ class LabellersView:
                 self._on_switch(name, bool(self._switches[name].value))
 
         return handle
+
+    def _on_gold(self) -> None:
+        store, run_id = self._store()
+        query_id, truth = int(self._gold_pair.value), TRUTHS[self._gold_truth.value]
+        try:
+            if store.get_query(query_id).run_id != run_id:
+                raise StoreError(f"pair #{query_id} belongs to another run: give a pair of this one")
+            store.set_truth(query_id, truth)
+        except StoreError as error:
+            self._message.content = f"**Not set:** {plain(error)}"
+            return
+        self._message.content = (
+            f"Pair #{query_id} is an ordinary pair again."
+            if truth is None
+            else f"Pair #{query_id} is a gold pair: each labeller who has not answered it is asked it "
+            "once, and their answers are measured against yours; nobody is told."
+        )
 
     def _on_switch(self, name: str, use: bool) -> None:
         store, run_id = self._store()

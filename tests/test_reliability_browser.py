@@ -1,5 +1,6 @@
 """Three people label one run in three real Chromium tabs, one of them at random; the operator's
-Run tab singles that one out, and its switch leaves their labels out of training.
+Run tab singles that one out, its switch leaves their labels out of training, and its form makes
+a pair a gold pair.
 
 The run's pairs come from a real MetaWorld rollout; half of them plan an overlap, the first two are
 gold pairs (as an operator marks them), and the reward model's prediction stored with each pair
@@ -19,7 +20,7 @@ from test_app import FakeLauncher, make_run, rollout_segments
 from test_browser import answer, browser, open_tab, shown_query
 
 from app.config import ServeConfig
-from app.labellers import USE_LABEL
+from app.labellers import GOLD_BUTTON, GOLD_PAIR, GOLD_TRUTH, USE_LABEL
 from app.server import App
 from rune import crowd
 from rune.store import NewQuery, Store
@@ -56,6 +57,12 @@ def served(tmp_path: Path) -> Iterator[App]:
     app.start()
     yield app
     app.stop()
+
+
+def field(label: str) -> str:
+    """The input of the side panel's widget labelled `label` (viser does not tie the two)."""
+    text = f'"{label}"' if "'" in label else f"'{label}'"
+    return f"xpath=//label[text()={text}]/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
 
 
 def truthful_choice(app: App, query_id: int) -> str:
@@ -97,17 +104,23 @@ def test_the_run_tab_singles_out_the_labeller_answering_at_random(browser: Any, 
         assert flagged and all(line.startswith("cy") for line in flagged), flagged
         assert "bo" in text and "per pair (median)" in text and "Agrees with others" in text
         ada.screenshot(path=str(served.active.run_dir / "labellers.png"))  # to look at
-        switch = (
-            f'xpath=//label[text()="{USE_LABEL.format(name="cy")}"]'
-            "/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
-        )
-        ada.locator(switch).click()
+        ada.locator(field(USE_LABEL.format(name="cy"))).click()
         ada.get_by_text("labels are left out of the reward model's training").wait_for(timeout=10_000)
         with Store.open(served.active.run_dir, create=False) as store:
             assert store.excluded(RUN) == {"cy"}
             labels = crowd.training_labels(store, RUN, "off")
         assert {lq.label.annotator for lq in labels.labelled} == {"ada", "bo"}
         panel.get_by_text("left out of training").wait_for(timeout=10_000)
+        # The operator knows the answer to a pair, and makes it a gold pair.
+        ada.locator(field(GOLD_PAIR)).fill(str(PAIRS))
+        ada.locator(field(GOLD_PAIR)).blur()
+        panel.locator(field(GOLD_TRUTH)).first.click()  # a Select: the shown input before its hidden value
+        ada.get_by_role("option", name="Right is better").click()
+        ada.wait_for_timeout(500)  # the values reach the server before the click does
+        ada.get_by_role("button", name=GOLD_BUTTON, exact=True).click()
+        ada.get_by_text(f"Pair #{PAIRS} is a gold pair").wait_for(timeout=10_000)
+        with Store.open(served.active.run_dir, create=False) as store:
+            assert store.query_checks(RUN)[PAIRS].truth == 1.0
     finally:
         for page in tabs.values():
             page.context.close()
