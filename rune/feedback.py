@@ -42,7 +42,7 @@ class FeedbackLoop:
         self.config, self.store, self.run_id = config, store, run_id
         self.ensemble, self.rng, self.labeller = ensemble, rng, labeller
         self._segments: dict[int, Segment] = {}
-        self._checks_rng = np.random.default_rng([config.seed, crowd.ESTIMATE_SEED])
+        self.checks_rng = np.random.default_rng([config.seed, crowd.ESTIMATE_SEED])
         """Draws the overlap and repeat plans, apart from `rng`: checks never change which pairs
         are asked."""
         self._unlabelled: list[CandidatePairs] = []
@@ -85,7 +85,7 @@ class FeedbackLoop:
             true_returns.append((segments[0].true_return, segments[1].true_return))
         query_ids = self.store.add_queries(self.run_id, session, rows)
         crowd.plan_checks(
-            self.store, self.run_id, query_ids, true_returns, c.overlap, c.repeat, c.gold, self._checks_rng
+            self.store, self.run_id, query_ids, true_returns, c.overlap, c.repeat, c.gold, self.checks_rng
         )
         return query_ids
 

@@ -388,6 +388,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             "state_entropy": self.state_entropy.state_dict(),
             "intrinsic": self.intrinsic.state_dict(),
             "rng": self.rng.bit_generator.state,
+            "checks_rng": self.feedback.checks_rng.bit_generator.state,
         }
 
     def load_checkpoint(self) -> None:
@@ -429,6 +430,8 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.ensemble.load_state_dict(state["ensemble"])
         self.state_entropy.load_state_dict(state["state_entropy"])
         self.rng.bit_generator.state = state["rng"]
+        if "checks_rng" in state:  # checkpoints from before the labellers' checks have none
+            self.feedback.checks_rng.bit_generator.state = state["checks_rng"]
         if "intrinsic" in state:  # PrefPPO checkpoints from before the shared loop have none (stateless)
             self.intrinsic.load_state_dict(state["intrinsic"])
         # Queries asked after the checkpoint are in the store: never ask them again, and in
