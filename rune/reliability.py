@@ -45,9 +45,9 @@ ReliabilityMode = Literal["off", "weight", "model"]
 """How reward training uses the estimates: not at all, weighting each label by its labeller's
 information `(1 - 2 eps)^2`, or modelling each label as Bradley-Terry flipped with probability eps."""
 
-MODEL_RATER = "reward model"
-"""The name the reward model's predictions go by among the raters (never a labeller's name: a
-labeller's is kept as typed, and this one is matched on its own)."""
+MODEL_RATER = "\x00reward model"
+"""The name the reward model's predictions go by among the raters: it starts with a control
+character, which no labeller's name keeps (`rune.store.clean_annotator`)."""
 
 MODEL_MARGIN = 0.1
 """The model's prediction counts as an answer only where it leaves P[right] 0.5 by at least this."""

@@ -147,6 +147,13 @@ def test_a_labeller_compared_with_nobody_keeps_a_wide_interval() -> None:
     assert entry.eps_high - entry.eps_low > 0.3
 
 
+def test_a_labeller_named_like_the_reward_model_is_a_labeller() -> None:
+    records = simulate({"reward model": 0.05, "bo": 0.3}, 300, np.random.default_rng(7), overlap=0.3)
+    result = estimate(records, np.random.default_rng(7))
+    assert [e.annotator for e in result.labellers] == ["bo", "reward model"]
+    assert result.model_eps is not None
+
+
 def test_the_same_seed_gives_the_same_estimate() -> None:
     records = simulate(TRUE_EPS, 200, np.random.default_rng(5))
     first = estimate(records, np.random.default_rng(9))
