@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 from test_app import FakeLauncher, make_run, rollout_segments
-from test_browser import answer, browser, open_tab, shown_query
+from test_browser import answer, browser, open_tab, serious_violations, shown_query
 
 from app.config import ServeConfig
 from app.labellers import GOLD_BUTTON, GOLD_PAIR, GOLD_TRUTH, USE_LABEL
@@ -104,6 +104,7 @@ def test_the_run_tab_singles_out_the_labeller_answering_at_random(browser: Any, 
         assert flagged and all(line.startswith("cy") for line in flagged), flagged
         assert "bo" in text and "per pair (median)" in text and "Agrees with others" in text
         ada.screenshot(path=str(served.active.run_dir / "labellers.png"))  # to look at
+        assert serious_violations(ada) == []  # the list and its switches, to a screen reader
         ada.locator(field(USE_LABEL.format(name="cy"))).click()
         ada.get_by_text("labels are left out of the reward model's training").wait_for(timeout=10_000)
         with Store.open(served.active.run_dir, create=False) as store:
