@@ -125,13 +125,14 @@ class RunEstimates:
 
     def __init__(self, store: Store, run_id: str) -> None:
         self.store, self.run_id = store, run_id
-        self._key: tuple[int, int, frozenset[str]] | None = None
+        self._key: tuple[int, str, frozenset[str]] | None = None
         self._estimate: Estimate | None = None
 
     def read(self) -> Estimate | None:
         """The estimate as the labels stand now; None before the first label."""
         labelled = self.store.labelled_queries(self.run_id, checks=True)
-        last = labelled[-1].query.id if labelled else 0
+        # An undo and a new answer keep the count: the newest label's time tells them apart.
+        last = labelled[-1].label.created_at if labelled else ""
         key = (len(labelled), last, self.store.excluded(self.run_id))
         if key != self._key:
             self._key = key

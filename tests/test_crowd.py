@@ -10,6 +10,7 @@ import pytest
 from store_writer import seed_queries
 
 from rune.config import ConfigError, TeacherConfig, TrainConfig, advice, validate
+from rune.crowd import RunEstimates
 from rune.store import Store
 from teachers import crowd_teachers, parse_crowd_member, run_crowd
 
@@ -70,3 +71,23 @@ def test_the_checks_options_are_validated() -> None:
             validate(TrainConfig(**options))  # type: ignore[arg-type]
     assert any("no overlap is asked" in note for note in advice(TrainConfig(overlap=0.1)))
     assert not any("overlap" in note for note in advice(TrainConfig(overlap=0.1, crowd=("oracle", "oracle"))))
+
+
+def test_the_monitors_estimate_follows_new_labels_and_exclusions_only(tmp_path: Path) -> None:
+    with Store.open(tmp_path) as store:
+        store.create_run(RUN, {})
+        seed_queries(store, RUN, 6, np.random.default_rng(2))
+        estimates = RunEstimates(store, RUN)
+        assert estimates.read() is None
+        query = store.claim_next(RUN, "tab", annotator="ada")
+        assert query is not None
+        store.submit_label(query.id, "tab", "left", "ada", "human")
+        first = estimates.read()
+        assert first is not None and first.get("ada") is not None
+        assert estimates.read() is first  # nothing changed: not computed again
+        store.set_excluded(RUN, "ada", True)
+        excluded = estimates.read()
+        assert excluded is not first and excluded is not None and excluded.labellers[0].excluded
+        store.undo_last("tab")
+        store.submit_label(query.id, "tab", "right", "ada", "human")  # the same count, a new answer
+        assert estimates.read() is not excluded
