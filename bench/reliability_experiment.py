@@ -8,8 +8,11 @@ environment steps, the paper's door-close script), 10% of the pairs also asked o
 labeller and 5% asked again of the same one (`--overlap 0.1 --repeat 0.05`), in four arms, each
 an ordinary `rune experiment` grid under OUT/ARM:
 
-- `careful`: two `oracle` labellers share the budget (the careful ones alone);
-- `off`: two `oracle` and one `mistake` labeller with eps = 0.4 share it, every label alike;
+- `careful`: two `oracle` labellers share the whole budget (a ceiling);
+- `excluded`: two `oracle` and one `mistake` labeller with eps = 0.4 share it, the careless one's
+  labels left out of training from the start (`--exclude mistake-3`): what the two careful
+  labellers' labels alone teach;
+- `off`: the same three, every label alike;
 - `weight`: the same three, `--reliability weight`;
 - `model`: the same three, `--reliability model`.
 
@@ -46,6 +49,7 @@ TRUE_EPS = {"oracle-1": 0.0, "oracle-2": 0.0, "mistake-3": 0.4}
 """Each simulated labeller's true share of wrong answers on decisive questions."""
 ARMS: dict[str, dict[str, object]] = {
     "careful": {"crowd": CAREFUL, "reliability": "off"},
+    "excluded": {"crowd": CROWD, "reliability": "off", "exclude": ("mistake-3",)},
     "off": {"crowd": CROWD, "reliability": "off"},
     "weight": {"crowd": CROWD, "reliability": "weight"},
     "model": {"crowd": CROWD, "reliability": "model"},
@@ -145,15 +149,16 @@ def verdicts(
         f"finished runs of the three-labeller arms: {sum(singled_out)} of {len(singled_out)}"
     )
     lines.append(f"- the careless labeller's 90% interval covers 0.4: {sum(covered)} of {len(covered)} runs")
-    careful, weight = mean("careful"), mean("weight")
+    alone, weight = mean("excluded"), mean("weight")
     verdict = (
         "not yet (runs unfinished)"
-        if math.isnan(careful + weight)
-        else ("met" if weight >= careful else "not met")
+        if math.isnan(alone + weight)
+        else ("met" if weight >= alone else "not met")
     )
     lines.append(
-        f"- `weight` mean final success {weight:.3f} >= `careful` {careful:.3f}: {verdict}; "
-        f"`off` {mean('off'):.3f}, `model` {mean('model'):.3f} for comparison"
+        f"- `weight` mean final success {weight:.3f} >= `excluded` (the careful labellers' labels "
+        f"alone) {alone:.3f}: {verdict}; beside them `careful` (the whole budget theirs) "
+        f"{mean('careful'):.3f}, `off` {mean('off'):.3f}, `model` {mean('model'):.3f}"
     )
     return lines
 

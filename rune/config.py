@@ -100,6 +100,10 @@ class TrainConfig:
     gold: int = 0
     """Gold pairs: this many of the first pairs with a clear true answer (the true reward) are asked
     of every labeller once, to measure them against the truth; never revealed on the page."""
+    exclude: tuple[str, ...] = ()
+    """Labellers whose labels never train the reward model, from the start of the run (they stay in
+    the store and in exports, flagged): the Run tab's switch, set beforehand, for example
+    `--exclude mistake-3`."""
     reliability: ReliabilityMode = "off"
     """How reward training uses each labeller's estimated reliability (`rune.reliability`): `off`,
     `weight` (each label weighted by its labeller's information, (1 - 2 eps)^2) or `model` (each
@@ -392,6 +396,8 @@ def _validate_checks(config: TrainConfig) -> None:
         )
     if config.gold < 0:
         raise ConfigError(f"--gold must not be negative, got {config.gold}")
+    if any(not name.strip() for name in config.exclude):
+        raise ConfigError("--exclude names labellers: give their names, none of them empty")
     if config.crowd and config.teacher.human:
         raise ConfigError("--crowd names scripted labellers: leave out --teacher human, or --crowd")
 

@@ -665,6 +665,8 @@ def _open_run(config: TrainConfig, store: Store) -> tuple[str, TrainConfig]:
             f"{config.resolved_run_dir()} already holds run {run_id!r}: pass --resume, or another --run-dir"
         )
     store.create_run(run_id, new_run_record(config))
+    for name in config.exclude:  # the operator's switch, set from the start
+        store.set_excluded(run_id, name, True)
     store.set_run_status(run_id, "running")
     return run_id, config
 

@@ -15,6 +15,7 @@ from rune.store import Store
 from teachers import crowd_teachers, parse_crowd_member, run_crowd
 
 RUN = "run-0"
+CROWD = ("oracle", "oracle", "mistake:eps=0.4")
 
 
 def test_crowd_members_parse_with_their_parameters_and_bad_ones_are_refused() -> None:
@@ -66,6 +67,7 @@ def test_the_checks_options_are_validated() -> None:
         ({"overlap": 0.6, "repeat": 0.6}, "add up to more than 1"),
         ({"gold": -1}, "--gold must not be negative"),
         ({"crowd": ("oracle",), "teacher": TeacherConfig("human")}, "--crowd names scripted labellers"),
+        ({"exclude": ("mistake-3", " ")}, "--exclude names labellers"),
     ]:
         with pytest.raises(ConfigError, match=message):
             validate(TrainConfig(**options))  # type: ignore[arg-type]
@@ -91,3 +93,12 @@ def test_the_monitors_estimate_follows_new_labels_and_exclusions_only(tmp_path: 
         store.undo_last("tab")
         store.submit_label(query.id, "tab", "right", "ada", "human")  # the same count, a new answer
         assert estimates.read() is not excluded
+
+
+def test_a_new_run_starts_with_its_excluded_labellers_switched_off(tmp_path: Path) -> None:
+    from rune.train import _open_run
+
+    config = TrainConfig(run_dir=tmp_path / "run", crowd=CROWD, exclude=("mistake-3",))
+    with Store.open(tmp_path / "run") as store:
+        run_id, _ = _open_run(config, store)
+        assert store.excluded(run_id) == {"mistake-3"}
