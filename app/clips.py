@@ -187,6 +187,9 @@ class ClipWorker:
         self._target: ClipTarget | None = None
         self._feed: OpenQueries | None = None
         self._failed: dict[int, str] = {}
+        self._made: dict[tuple[str, int, int], int] = {}
+        """(run, left segment, right segment) -> the query whose clip shows them: a pair asked
+        again (an overlap, a gold pair) shows the clip already made."""
         self._eval: EvalClip | None = None
         self._eval_seen: tuple[Store | None, int] = (None, 0)  # (store, the last evaluation event read)
         self._lock = threading.Lock()
@@ -362,6 +365,12 @@ class ClipWorker:
         return True
 
     def _render(self, target: ClipTarget, query: Query, renderer: SegmentRenderer) -> None:
+        pair = (target.run_id, query.segment0_id, query.segment1_id)
+        made = self._made.get(pair)
+        clip = None if made is None else target.cache.get(made)
+        if clip is not None:
+            self._save(target, query.id, clip)
+            return
         try:
             left, right = (target.store.get_segment(i) for i in (query.segment0_id, query.segment1_id))
             clip = render_pair_clip(renderer, left, right, fps=self.fps)
@@ -370,6 +379,7 @@ class ClipWorker:
             self._failed[query.id] = f"{type(error).__name__}: {error}"
             self._ready(query.id)
         else:
+            self._made[pair] = query.id
             self._save(target, query.id, clip)
 
 
