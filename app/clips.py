@@ -57,18 +57,24 @@ class EvalClip:
     """Its segment in the store."""
     env_step: int
     """The env step of the evaluation."""
-    solved: bool
-    """Whether the episode solved the task."""
+    outcome: str
+    """How the episode went, for its caption: `solved the task`, `did not solve the task`, or (for a
+    task without a success flag) `returned 123.4`."""
     clip: bytes
     """The clip (MP4, or GIF as the fallback)."""
 
 
-def parse_eval_event(message: str) -> tuple[int, int, bool] | None:
-    """`"<segment id> <env step> solved|not solved"` -> (segment id, env step, solved); None if malformed."""
+def parse_eval_event(message: str) -> tuple[int, int, str] | None:
+    """`"<segment id> <env step> solved|not solved|return R"` -> (segment id, env step, the caption's
+    outcome); None if malformed."""
     parts = message.split(" ", 2)
     if len(parts) != 3 or not parts[0].isdigit() or not parts[1].isdigit():
         return None
-    return int(parts[0]), int(parts[1]), parts[2] == "solved"
+    if parts[2].startswith("return "):
+        outcome = f"returned {parts[2].removeprefix('return ')}"
+    else:
+        outcome = "solved the task" if parts[2] == "solved" else "did not solve the task"
+    return int(parts[0]), int(parts[1]), outcome
 
 
 class OpenQueries:
@@ -350,7 +356,7 @@ class ClipWorker:
         parsed = parse_eval_event(events[-1].message)
         if parsed is None:
             return False
-        segment_id, env_step, solved = parsed
+        segment_id, env_step, outcome = parsed
         try:
             segment = target.store.get_segment(segment_id)
             clip = render_segment_clip(renderer, segment, stride=EVAL_STRIDE, fps=self.fps)
@@ -358,7 +364,7 @@ class ClipWorker:
             log.exception("cannot render the evaluation episode (segment %d)", segment_id)
             return True
         if self._target is target:
-            self._eval = EvalClip(segment_id, env_step, solved, clip)
+            self._eval = EvalClip(segment_id, env_step, outcome, clip)
         return True
 
     def _render(self, target: ClipTarget, query: Query, renderer: SegmentRenderer) -> None:
@@ -417,8 +423,7 @@ def clip_html(query_id: int, clip: bytes, speed: float, nonce: int, alt: str) ->
 def eval_clip_html(clip: EvalClip) -> str:
     """The latest evaluation episode as a looping, muted `<video>` (or GIF) with a caption."""
     media, _ = _media(clip.clip, "rune-eval", "the latest evaluation")
-    outcome = "solved the task" if clip.solved else "did not solve the task"
-    note = f"evaluation at step {clip.env_step:,}: {outcome} (shown at {EVAL_STRIDE}x)"
+    note = f"evaluation at step {clip.env_step:,}: {clip.outcome} (shown at {EVAL_STRIDE}x)"
     note_style = f"color:{NOTE_COLOUR};font-size:0.85em;margin-top:2px"
     caption = f'<div style="{note_style}">{html.escape(note)}</div>'
     return f'<div data-segment-id="{clip.segment_id}">{media}{caption}</div>'

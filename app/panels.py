@@ -11,7 +11,7 @@ import viser.uplot
 
 from app.clips import EvalClip, eval_clip_html
 from app.messages import plain
-from app.runs import METHODS, FormError, new_run_config
+from app.runs import METHODS, FormError, FormFamily, family_title, form_families, new_run_config
 from app.stats import Curve, RunSnapshot, pace_text, percent
 from rune.store import StoreError
 
@@ -79,6 +79,8 @@ def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) ->
         lines.append(accuracy)
     if len(snapshot.success):
         lines.append(f"**Success rate:** {percent(snapshot.success.last)} at the last evaluation")
+    elif len(snapshot.returns):  # a task without a success flag
+        lines.append(f"**Return:** {snapshot.returns.last:.1f} at the last evaluation")
     return "  \n".join(lines)
 
 
@@ -112,6 +114,14 @@ def outcome_text(snapshot: RunSnapshot, labelled: int) -> str:
             f"At its last {len(last)} evaluations the robot succeeded in {each} of its episodes "
             f"(mean {percent(float(last.mean()))}); at the first, {percent(float(success.values[0]))}. "
             "The success curve shows the way there, and the clip what it does now."
+        )
+    elif len(snapshot.returns):  # a task without a success flag: its return says how it went
+        last = snapshot.returns.values[-LAST_EVALUATIONS:]
+        each = ", ".join(f"{float(v):.1f}" for v in last)
+        lines.append(
+            f"At its last {len(last)} evaluations the robot's mean return was {each} "
+            f"(mean {float(last.mean()):.1f}); at the first, {float(snapshot.returns.values[0]):.1f}. "
+            "The return curve shows the way there, and the clip what it does now."
         )
     else:
         lines.append("No evaluation has run yet, so there is no success rate to show.")
@@ -188,8 +198,13 @@ class ControlsView:
 
     def _build_new_run_form(self, gui: viser.GuiApi) -> None:
         base = self.app.active.config
+        families = {family.title: family for family in form_families()}
         with gui.add_folder("New run", expand_by_default=False):
-            self._task = gui.add_text("Task", base.task, hint="A MetaWorld v3 task, for example door-open-v3")
+            title = family_title(base.task)
+            self._family = gui.add_dropdown("Task family", tuple(families), initial_value=title)
+            self._task = gui.add_text("Task", base.task, hint="A task name, with its family's prefix")
+            self._names = gui.add_markdown(f"*{families[title].names}*")
+            self._family.on_update(lambda _: self._on_family(families[self._family.value]))
             self._method = gui.add_dropdown("Method", METHODS, initial_value=base.method)
             self._feedback = gui.add_number("Label budget", base.feedback, min=1, step=1)
             self._beta0 = gui.add_number("beta0", base.beta0, min=0.0, step=0.001)
@@ -217,6 +232,10 @@ class ControlsView:
             return
         self._resume.visible = False
         self._message.content = "Resuming from the last checkpoint…"
+
+    def _on_family(self, family: FormFamily) -> None:
+        self._task.value = family.example  # type: ignore[misc]  # viser's setter is typed wider
+        self._names.content = f"*{family.names}*"
 
     def _download_handler(self, suffix: str) -> Callable[[Any], None]:
         return lambda _: self._on_download(suffix)

@@ -8,9 +8,10 @@ from pathlib import Path
 from typing import get_args
 
 from rune.config import ConfigError, Method, TrainConfig, validate
-from rune.envs import UnknownTaskError, check_task
+from rune.families import FAMILIES, check_task, family_of
 from rune.render.views import task_view
 from rune.store import Store
+from rune.tasks import UnknownTaskError
 from teachers import check_teacher
 
 METHODS: tuple[str, ...] = get_args(Method)
@@ -55,8 +56,48 @@ def fresh_run_dir(root: Path, name: str) -> Path:
     return candidate
 
 
+@dataclasses.dataclass(frozen=True)
+class FormFamily:
+    """A task family as the new-run form offers it."""
+
+    title: str
+    """Its name in the form's dropdown."""
+    example: str
+    """The task the form fills in when the family is picked."""
+    names: str
+    """The names it has, as a line under the task box (or how to name one's own)."""
+
+
+LISTED_NAMES = 12
+"""Names of a family the form's note shows before it says how many more there are."""
+
+
+def form_families() -> list[FormFamily]:
+    """Every task family (`rune.families.FAMILIES`) for the new-run form, MetaWorld first."""
+    families = []
+    for family in FAMILIES.values():
+        names = family.names()
+        if names:
+            more = f" and {len(names) - LISTED_NAMES} more" if len(names) > LISTED_NAMES else ""
+            line = f"For example {', '.join(names[:LISTED_NAMES])}{more}."
+        elif family.prefix == "module":
+            line = "Your gymnasium environment over a MuJoCo model: module:PACKAGE.MODULE:FACTORY."
+        else:
+            line = f"Not installed here: {family.example} would need its package (see the README)."
+        families.append(FormFamily(family.title, family.example, line))
+    return families
+
+
+def family_title(task: str) -> str:
+    """The form's family title of `task` (MetaWorld's for a name it cannot place)."""
+    try:
+        return family_of(task).title
+    except UnknownTaskError:
+        return FAMILIES[""].title
+
+
 def check_config(config: TrainConfig) -> None:
-    """Raise FormError unless `config` names a MetaWorld task and valid options."""
+    """Raise FormError unless `config` names a task of a known family and valid options."""
     try:
         check_task(config.task)
         validate(config)

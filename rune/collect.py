@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from rune.buffer import ReplayBuffer
-from rune.envs import MetaWorldEnv
+from rune.tasks import Task
 from rune.types import Segment, TaskState
 
 
@@ -33,7 +33,7 @@ class EpisodeStats:
     true_return: float
     """Sum of the environment's rewards."""
     success: bool
-    """Whether `info["success"]` was ever set."""
+    """Whether the task's success flag was ever set (always False for a task without one)."""
     length: int
     """Steps taken."""
 
@@ -41,7 +41,7 @@ class EpisodeStats:
 class Collector:
     """Steps one environment with the agent (or at random) and stores every transition."""
 
-    def __init__(self, env: MetaWorldEnv, buffer: ReplayBuffer, episode: int) -> None:
+    def __init__(self, env: Task, buffer: ReplayBuffer, episode: int) -> None:
         self.env = env
         self.buffer = buffer
         self.episode = episode
@@ -103,13 +103,15 @@ class EvalStats:
     """The first episode whole, with its physics states to re-render it (when asked for)."""
     first_success: bool = False
     """Whether the first episode solved the task."""
+    first_return: float = 0.0
+    """The first episode's true return."""
 
 
 EVAL_EPISODE = -1
 """The `episode` of a recorded evaluation episode (training episodes count from 0)."""
 
 
-def evaluate(agent: Policy, env: MetaWorldEnv, episodes: int, record_first: bool = False) -> EvalStats:
+def evaluate(agent: Policy, env: Task, episodes: int, record_first: bool = False) -> EvalStats:
     """Run `episodes` deterministic episodes and report success rate and mean true return.
 
     `record_first` keeps the first episode as a `Segment`, so that people can watch what the
@@ -133,7 +135,8 @@ def evaluate(agent: Policy, env: MetaWorldEnv, episodes: int, record_first: bool
         successes.append(success)
         returns.append(total)
     first_success = bool(successes[0]) if successes else False
-    return EvalStats(float(np.mean(successes)), float(np.mean(returns)), first, first_success)
+    first_return = float(returns[0]) if returns else 0.0
+    return EvalStats(float(np.mean(successes)), float(np.mean(returns)), first, first_success, first_return)
 
 
 def _episode_segment(

@@ -73,11 +73,13 @@ class TrainConfig:
     `--preset paper` takes the script of the run's own task."""
 
     task: str = "door-close-v3"
-    """MetaWorld v3 task name."""
+    """The task: a MetaWorld v3 name (`door-close-v3`), `gym:ID` (a gymnasium MuJoCo environment,
+    `gym:HalfCheetah-v5`), `dmc:DOMAIN-TASK` (a DeepMind Control Suite task, `dmc:walker-walk`) or
+    `module:MODULE:FACTORY` (your own gymnasium environment over a MuJoCo model)."""
     goals: Goals = "paper"
-    """Environment protocol: `paper` (B-Pref's and the RUNE paper's: a fresh goal placement every
-    reset, goal hidden from the observation) or `mt1` (one of MT1's 50 fixed variations, goal
-    observable)."""
+    """MetaWorld's environment protocol (other families have one and ignore it): `paper` (B-Pref's
+    and the RUNE paper's: a fresh goal placement every reset, goal hidden from the observation) or
+    `mt1` (one of MT1's 50 fixed variations, goal observable)."""
     method: Method = "rune"
     """Exploration bonus added to the learned reward (or `task-reward`: no learned reward at all)."""
     algo: Literal["sac", "ppo"] = "sac"
@@ -187,7 +189,8 @@ class TrainConfig:
     """Minutes of wall time after which a checkpoint is written even between `checkpoint_every`
     steps, so a killed run loses at most this much work."""
     max_episode_steps: int = 500
-    """Episode time limit (MetaWorld's is 500)."""
+    """Episode time limit, or the task's own where that is shorter: MetaWorld's is 500; gymnasium's
+    locomotion tasks and the DeepMind Control Suite's have 1000 (give 1000 for their full episodes)."""
     label_timeout: float = 0.0
     """Seconds a session waits for labels before training on what it has; 0 waits for all."""
     device: str = "cpu"
@@ -233,7 +236,8 @@ class TrainConfig:
 
     def resolved_run_dir(self) -> Path:
         """The run directory, defaulted from task, method and seed."""
-        return self.run_dir or Path("runs") / f"{self.task}-{self.method}-s{self.seed}"
+        task = self.task.replace(":", "-").replace("/", "-")  # `gym:Hopper-v5`: no separators in a name
+        return self.run_dir or Path("runs") / f"{task}-{self.method}-s{self.seed}"
 
 
 def one_line(error: BaseException) -> str:

@@ -1,24 +1,32 @@
 """MetaWorld v3 tasks whose every step can be replayed: seeded, float32, with captured physics.
 
-An episode's reset fixes a `TaskState` (which goal variation, where the objects and markers sit);
-each step's full physics state comes from `mujoco.mj_getState`. Together they restore any stored
-step in a fresh environment, with the same observation and the same rendered frame.
+`MetaWorldEnv` is the MetaWorld family of `rune.tasks.Task` (names with no prefix). An episode's
+reset fixes a `TaskState` (which goal variation, where the objects and markers sit); each step's
+full physics state comes from `mujoco.mj_getState`. Together they restore any stored step in a
+fresh environment, with the same observation and the same rendered frame.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import os
 from typing import Any, Literal
 
 import numpy as np
 
+from rune.tasks import Step, TaskView, UnknownTaskError
 from rune.types import TaskState
 
-
-class UnknownTaskError(ValueError):
-    """A task name that MetaWorld v3 does not have."""
+__all__ = [
+    "GOALS",
+    "Goals",
+    "MetaWorldEnv",
+    "Step",
+    "UnknownTaskError",
+    "check_task",
+    "default_gl_backend",
+    "task_names",
+]
 
 
 def task_names() -> list[str]:
@@ -38,22 +46,6 @@ def check_task(name: str) -> str:
     raise UnknownTaskError(
         f"unknown MetaWorld task {name!r}.{hint} Valid names end in -v3, for example door-close-v3."
     )
-
-
-@dataclasses.dataclass(frozen=True)
-class Step:
-    """What one environment step returned, in the project's dtypes."""
-
-    obs: np.ndarray
-    """Observation after the step, (obs_dim,) float32."""
-    reward: float
-    """Ground-truth reward."""
-    success: bool
-    """MetaWorld's success flag for this step."""
-    terminated: bool
-    """True at a terminal state (MetaWorld never terminates; kept for the buffer's bootstrap)."""
-    truncated: bool
-    """True when the episode hit its time limit."""
 
 
 Goals = Literal["paper", "mt1"]
@@ -109,6 +101,8 @@ class MetaWorldEnv:
         self.act_dim = int(np.prod(self._env.action_space.shape or (0,)))
         self.physics_dim = int(mujoco.mj_stateSize(self._env.model, self._state_spec))
         self.task_state: TaskState | None = None
+        self.has_success = True
+        self.view: TaskView = _view(self.task)
         self._steps = 0
 
     @property
@@ -251,6 +245,12 @@ class MetaWorldEnv:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _view(task: str) -> TaskView:
+    from rune.render.views import task_view  # the render package imports this module
+
+    return task_view(task)
 
 
 def default_gl_backend() -> None:

@@ -24,7 +24,7 @@ the reward's advantage over a random action at s, plus the discounted random-act
 state reached. Nothing about R(s, A) at other actions can be read off a dataset, so for the true
 reward M is measured in the simulator: `coverage_from_random_policy` rolls out a random policy and,
 at every state it visits, steps MetaWorld with each of the `n_mean` draws A_j and puts the physics
-back (`MetaWorldEnv.rewards_of_actions`). The learned reward is evaluated at the very same (state, A_j)
+back (`Task.rewards_of_actions`). The learned reward is evaluated at the very same (state, A_j)
 pairs, so both estimates share their randomness.
 
 **Sample estimate.** M(x) is the mean over n_mean draws (A_j, S'_j) shared by all states, A_j
@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from rune.envs import MetaWorldEnv
+    from rune.tasks import Task
 
 StateActionReward = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """R(s, a) on a batch: obs (n, obs_dim) and act (n, act_dim) to rewards (n,)."""
@@ -241,7 +241,7 @@ _Transition = tuple[np.ndarray, np.ndarray, np.ndarray, float, float, float]
 
 
 def _random_episode(
-    env: MetaWorldEnv, probe_actions: np.ndarray, rng: np.random.Generator, limit: int
+    env: Task, probe_actions: np.ndarray, rng: np.random.Generator, limit: int
 ) -> list[_Transition]:
     """Up to `limit` transitions (s, a, s', r, M(s), M(s')) of one uniformly random episode.
 
@@ -263,12 +263,12 @@ def _random_episode(
 
 
 def coverage_from_random_policy(
-    env: MetaWorldEnv, n_steps: int, rng: np.random.Generator, n_mean: int = 4
+    env: Task, n_steps: int, rng: np.random.Generator, n_mean: int = 4
 ) -> Coverage:
     """`n_steps` transitions of uniformly random actions in `env`, with the true reward for EPIC.
 
     The paper takes EPIC's coverage distribution from random-policy rollouts. Every visited state
-    is also tried with the n_mean shared draws A_j (`MetaWorldEnv.rewards_of_actions`), so a rollout costs
+    is also tried with the n_mean shared draws A_j (`Task.rewards_of_actions`), so a rollout costs
     about n_steps * (1 + n_mean) MetaWorld steps, some 0.6 ms each: build it once per run and
     reuse it for every evaluation. One step moves MetaWorld's reward little, so few draws suffice:
     on drawer-open and door-close (2000 steps) the canonical true reward with n_mean 4 is within

@@ -383,7 +383,7 @@ class FinalResult:
     """
 
     success: float
-    """Mean success rate of the last evaluations."""
+    """Mean success rate of the last evaluations (NaN for a task without a success flag)."""
     ret: float
     """Mean true return of the last evaluations."""
     train_success: float
@@ -392,16 +392,15 @@ class FinalResult:
     @classmethod
     def of(cls, metrics: dict[str, dict[int, float]]) -> FinalResult | None:
         """The run's final result, or None when it has fewer than `FINAL_EVALUATIONS` evaluations."""
-        success = metrics.get(SUCCESS, {})
-        steps = sorted(success)
+        success, returns = metrics.get(SUCCESS, {}), metrics.get(RETURN, {})
+        steps = sorted(success or returns)  # a task without a success flag logs only returns
         if len(steps) < FINAL_EVALUATIONS:
             return None
         last = steps[-FINAL_EVALUATIONS:]
         since = steps[-FINAL_EVALUATIONS - 1] if len(steps) > FINAL_EVALUATIONS else 0
-        returns = metrics.get(RETURN, {})
         train = [v for step, v in metrics.get(TRAIN_SUCCESS, {}).items() if since < step <= last[-1]]
         return cls(
-            success=sum(success[s] for s in last) / len(last),
+            success=sum(success[s] for s in last) / len(last) if success else float("nan"),
             ret=sum(returns[s] for s in last if s in returns) / max(1, sum(s in returns for s in last)),
             train_success=sum(train) / len(train) if train else float("nan"),
         )
@@ -466,7 +465,8 @@ def summary_table(results: Sequence[CellResult]) -> str:
     for (task, feedback, label), group in _groups(results).items():
         finals = [f for r in group if (f := r.final) is not None]
         train = [f.train_success for f in finals if f.train_success == f.train_success]  # NaN-free
-        success, returns = [f.success for f in finals], [f.ret for f in finals]
+        success = [f.success for f in finals if f.success == f.success]  # none without a success flag
+        returns = [f.ret for f in finals]
         lines.append(
             f"| {task} | {feedback} | {label} | {_cell_text(success, 2)} | {_cell_text(train, 2)} | "
             f"{_cell_text(returns, 0)} | {len(finals)}/{len(group)} |"
@@ -495,7 +495,8 @@ def smallest_budgets(results: Sequence[CellResult]) -> str:
             if len(finals := [f for r in group if (f := r.final) is not None]) == len(group)
         }
         solved = [feedback for feedback, finals in done.items() if all(f.success >= SOLVED for f in finals)]
-        smallest = str(solved[0]) if solved else "none"
+        flagless = any(f.success != f.success for finals in done.values() for f in finals)
+        smallest = str(solved[0]) if solved else "no success flag" if flagless else "none"
         lines.append(f"| {task} | {label} | {smallest} | {', '.join(map(str, done)) or 'none yet'} |")
     return "\n".join(lines)
 
@@ -527,8 +528,11 @@ def plot_curves(results: Sequence[CellResult], out: Path) -> list[Path]:
             ax.set(xlabel="environment steps", ylabel=title)
             ax.grid(alpha=0.3)
         axes[0].set_ylim(-0.05, 1.05)
-        if axes[0].get_legend_handles_labels()[0]:  # no line when no seed of the panel logged yet
-            axes[0].legend(loc="best", fontsize="small")
+        # No line when no seed of the panel logged yet; no success line for a task without the flag.
+        for ax in axes:
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(loc="best", fontsize="small")
+                break
         path = out / f"{task}-f{feedback}.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)
@@ -623,7 +627,7 @@ PER_CELL = {
 
 def _check(config: ExperimentConfig) -> None:
     """Every cell's options must be valid before any training starts."""
-    from rune.envs import check_task
+    from rune.families import check_task
 
     defaults = TrainConfig()
     for name, instead in PER_CELL.items():
@@ -699,7 +703,7 @@ def experiment_main(config: ExperimentConfig, labeller_factory: LabellerFactory)
     `labeller_factory` builds each cell's scripted teacher; it must be a module-level function, as
     it travels to the worker processes (and Ray's) by name.
     """
-    from rune.envs import UnknownTaskError
+    from rune.tasks import UnknownTaskError
 
     # Absolute, so the run directories mean the same to every worker (Ray's run elsewhere).
     config = dataclasses.replace(config, out=config.out.absolute())

@@ -13,7 +13,8 @@ from pathlib import Path
 from rune.store import Store
 
 EVAL_SUCCESS = "eval/success_rate"
-"""Fraction of the deterministic evaluation episodes that ever succeeded."""
+"""Fraction of the deterministic evaluation episodes that ever succeeded (not logged for a task
+without a success flag: readers show `EVAL_RETURN` instead)."""
 EVAL_RETURN = "eval/return"
 """Mean true return of the deterministic evaluation episodes."""
 TRAIN_RETURN = "train/return"
@@ -47,8 +48,10 @@ REWARD_PSEUDO_CONFIDENT = "reward/pseudo_confident"
 """With `--pseudo-labels`: the share of drawn unlabelled pairs confident enough to be pseudo-labelled."""
 
 
-def episode_metrics(true_return: float, success: bool) -> dict[str, float]:
-    """What a finished training episode logs."""
+def episode_metrics(true_return: float, success: bool | None) -> dict[str, float]:
+    """What a finished training episode logs (no success for a task without a success flag)."""
+    if success is None:
+        return {TRAIN_RETURN: true_return}
     return {TRAIN_RETURN: true_return, TRAIN_SUCCESS: float(success)}
 
 

@@ -33,8 +33,8 @@ from rune import metrics
 from rune.buffer import BufferSpec, ReplayBuffer
 from rune.collect import Collector, EvalStats, Policy, evaluate
 from rune.config import ConfigError, TrainConfig, advice, one_line, validate
-from rune.envs import MetaWorldEnv, UnknownTaskError, check_task
 from rune.epic import Coverage, coverage_from_random_policy, epic_distance_to_true
+from rune.families import check_task, open_task
 from rune.feedback import FeedbackLoop, reward_metrics
 from rune.files import atomic_write
 from rune.intrinsic import ExponentialDecay, IntrinsicReward, StateEntropyReward, make_intrinsic
@@ -45,6 +45,7 @@ from rune.runtime import retain_freed_memory
 from rune.sac import SAC, Batch
 from rune.schedule import Schedule
 from rune.store import Store, StoreError
+from rune.tasks import UnknownTaskError
 
 Phase = Literal[
     "collecting",
@@ -128,7 +129,8 @@ never stops for a whole pass (about 1 ms per thousand slots on two cores)."""
 
 
 EVAL_CLIP_EVENT = "eval-episode"
-"""The event announcing a recorded evaluation episode: `"<segment id> <env step> solved|not solved"`."""
+"""The event announcing a recorded evaluation episode: `"<segment id> <env step> solved|not solved"`,
+or `"<segment id> <env step> return R"` for a task without a success flag."""
 
 
 _DAMAGED = (RuntimeError, ValueError, EOFError, KeyError, TypeError, AttributeError, IndexError)
@@ -175,8 +177,8 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.rng = np.random.default_rng(config.seed)
         self.last_checkpoint = self.clock = time.monotonic()
         limit = config.max_episode_steps
-        self.env = MetaWorldEnv(config.task, config.seed, limit, config.goals)
-        self.eval_env = MetaWorldEnv(config.task, config.seed + 10_000, limit, config.goals)
+        self.env = open_task(config.task, config.seed, limit, config.goals)
+        self.eval_env = open_task(config.task, config.seed + 10_000, limit, config.goals)
         obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
         self.buffer = ReplayBuffer(BufferSpec(self.buffer_capacity(), obs_dim, act_dim, self.env.physics_dim))
         self.agent = self.make_agent(obs_dim, act_dim)
@@ -265,7 +267,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             if progress_bar and _crossed(before, p.env_step, POSTFIX_EVERY):  # counting labels is a query
                 bar.set_postfix(
                     phase=self.phase,
-                    success=f"{p.last_success:.2f}",
+                    **({"success": f"{p.last_success:.2f}"} if self.env.has_success else {}),
                     labels=f"{self.feedback.labels_used()}/{c.feedback}",
                     refresh=False,
                 )
@@ -338,7 +340,8 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         p.env_step += 1
         p.episode = self.collector.episode
         if finished is not None:
-            self.metrics.log(p.env_step, metrics.episode_metrics(finished.true_return, finished.success))
+            success = finished.success if self.env.has_success else None
+            self.metrics.log(p.env_step, metrics.episode_metrics(finished.true_return, success))
 
     def reference_states(self) -> torch.Tensor:
         """A uniform sample of the buffer's states, (STATENT_REFERENCE, obs_dim), for `statent`."""
@@ -483,11 +486,13 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         if stats.first_episode is not None:
             segment_id = self.store.add_segment(self.run_id, stats.first_episode)
             outcome = "solved" if stats.first_success else "not solved"
+            if not self.eval_env.has_success:
+                outcome = f"return {stats.first_return:.1f}"
             self.store.add_event(self.run_id, EVAL_CLIP_EVENT, f"{segment_id} {p.env_step} {outcome}")
         p.eval_seconds += self.tick()
         p.last_success, p.next_eval_step = stats.success_rate, p.env_step + self.config.eval_every
         values = {
-            metrics.EVAL_SUCCESS: stats.success_rate,
+            **({metrics.EVAL_SUCCESS: stats.success_rate} if self.eval_env.has_success else {}),
             metrics.EVAL_RETURN: stats.mean_return,
             metrics.LABELS: float(self.feedback.labels_used()),
             metrics.BETA: self.beta(p.env_step),

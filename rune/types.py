@@ -39,12 +39,21 @@ def check_array(
     raise ValueError(f"{name} must be a {ndim}-d {np.dtype(dtype).name}{leading} array, got {got}")
 
 
+MODEL_FIELD_PREFIX = "model/"
+"""The prefix of `TaskState.model_fields`' keys in its stored arrays."""
+
+
 @dataclasses.dataclass(frozen=True)
 class TaskState:
-    """What an episode's reset chose: enough, with a physics state, to reproduce any of its steps."""
+    """What an episode's reset chose: enough, with a physics state, to reproduce any of its steps.
+
+    The model fields a reset may move, whatever the task's family (`rune.tasks`): MetaWorld places
+    objects and markers in the model; a DeepMind Control reacher moves its target's geom. Most
+    gymnasium tasks draw only `qpos` and `qvel`, which the physics state holds.
+    """
 
     task: str
-    """MetaWorld task name, for example `door-close-v3`."""
+    """Task name with its family prefix, as `--task` takes it: `door-close-v3`, `gym:Hopper-v5`."""
     task_index: int
     """Index of the goal variation among the task's MT1 training tasks; -1 where the placement was
     drawn fresh (the `paper` protocol) or is unknown."""
@@ -55,13 +64,19 @@ class TaskState:
     site_pos: np.ndarray
     """`model.site_pos` after reset, (nsite, 3) float64: goal and target markers."""
     target_pos: np.ndarray
-    """The goal position the observation reports, (3,) float64."""
+    """The goal position a MetaWorld observation reports, (3,) float64; (0,) for other families."""
+    model_fields: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    """Other `model` arrays the reset set, by field name, float64 (`geom_pos` where a DeepMind
+    Control reacher places its target, `light_pos` where a swimmer's light follows it); empty for
+    MetaWorld and for states stored before they were kept."""
 
     def __post_init__(self) -> None:
         check_array("body_pos", self.body_pos, 2, np.float64)
         check_array("body_quat", self.body_quat, 2, np.float64)
         check_array("site_pos", self.site_pos, 2, np.float64)
         check_array("target_pos", self.target_pos, 1, np.float64)
+        for name, array in self.model_fields.items():
+            check_array(f"model_fields[{name!r}]", array, 2, np.float64)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The state as named arrays, for storage in an `.npz` blob."""
@@ -72,6 +87,7 @@ class TaskState:
             "body_quat": self.body_quat,
             "site_pos": self.site_pos,
             "target_pos": self.target_pos,
+            **{MODEL_FIELD_PREFIX + name: array for name, array in self.model_fields.items()},
         }
 
     @classmethod
@@ -84,6 +100,11 @@ class TaskState:
             body_quat=np.asarray(arrays["body_quat"], np.float64),
             site_pos=np.asarray(arrays["site_pos"], np.float64),
             target_pos=np.asarray(arrays["target_pos"], np.float64),
+            model_fields={
+                key.removeprefix(MODEL_FIELD_PREFIX): np.asarray(array, np.float64)
+                for key, array in arrays.items()
+                if key.startswith(MODEL_FIELD_PREFIX)
+            },
         )
 
 

@@ -1,4 +1,4 @@
-"""Upright off-screen frames of MetaWorld scenes, live or re-rendered from stored physics states."""
+"""Upright off-screen frames of any task's MuJoCo scene, live or re-rendered from stored physics states."""
 
 from __future__ import annotations
 
@@ -13,9 +13,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from rune.envs import MetaWorldEnv, check_task
+from rune.families import check_task, open_task
 from rune.render.backend import import_mujoco, open_renderer, select_backend
 from rune.render.views import UPSIDE_DOWN_CAMERAS, task_view
+from rune.tasks import Task
 from rune.types import Segment, TaskState
 
 FAST_OFF_FLAGS = ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX")
@@ -53,7 +54,7 @@ class FrameRenderer:
             raise ValueError(f"frame size must be positive, got {width}x{height}")
         mujoco = import_mujoco(backend)
         self.width, self.height, self.camera = width, height, camera
-        self._camera_id = _camera_id(mujoco, model, camera)
+        self._camera = _camera(mujoco, model, camera)
         self._rotate = camera in UPSIDE_DOWN_CAMERAS
         self._off_flags = () if quality else tuple(getattr(mujoco.mjtRndFlag, f) for f in FAST_OFF_FLAGS)
         _prepare_model(model, width, height, quality)
@@ -64,7 +65,7 @@ class FrameRenderer:
     def render(self, data: Any, out: np.ndarray | None = None) -> np.ndarray:
         """The frame of `data`'s current state, (height, width, 3) uint8, written to `out` if given."""
         renderer = self._renderer
-        renderer.update_scene(data, self._camera_id)
+        renderer.update_scene(data, self._camera)
         for flag in self._off_flags:
             renderer.scene.flags[flag] = 0
         renderer.render(out=self._scratch)
@@ -88,7 +89,7 @@ class FrameRenderer:
 class SegmentRenderer:
     """Re-renders stored segments of one task, frames spread over `threads` render threads.
 
-    Each thread owns one MetaWorld env and one off-screen renderer, both reused for every frame (a
+    Each thread owns one environment of the task and one off-screen renderer, both reused for every frame (a
     GL context belongs to the thread that made it), so this object may be called from any thread.
     Any segment of the task renders, whatever episode or goal variation it came from: each frame
     restores the segment's task state and physics. Use it as a context manager.
@@ -106,14 +107,14 @@ class SegmentRenderer:
         backend: str | None = None,
         threads: int = 2,
     ) -> None:
-        """Open the renderer; `camera` None takes the task's camera from assets/tasks.json.
+        """Open the renderer; `camera` None takes the task's camera (`rune.render.views.task_view`).
 
         The first thread is ready on return; the others open one after another in the
         background and join in as they are ready.
         """
         if threads < 1:
             raise ValueError(f"threads must be at least 1, got {threads}")
-        select_backend(backend)  # before MetaWorld imports mujoco
+        select_backend(backend)  # before any environment imports mujoco
         self.task, self.width, self.height = check_task(task), width, height
         self.camera = camera or task_view(task).camera
         self._seed, self._quality = seed, quality
@@ -176,9 +177,9 @@ class SegmentRenderer:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _open_lane(self) -> tuple[MetaWorldEnv, FrameRenderer]:
+    def _open_lane(self) -> tuple[Task, FrameRenderer]:
         with _ENV_LOCK:
-            env = MetaWorldEnv(self.task, self._seed)
+            env = open_task(self.task, self._seed)
         try:
             return env, FrameRenderer(env.model, self.width, self.height, self.camera, quality=self._quality)
         except BaseException:
@@ -206,7 +207,7 @@ class _Job:
     out: np.ndarray | None
     future: Future[np.ndarray]
 
-    def run(self, env: MetaWorldEnv, frames: FrameRenderer) -> None:
+    def run(self, env: Task, frames: FrameRenderer) -> None:
         if not self.future.set_running_or_notify_cancel():
             return
         try:
@@ -221,7 +222,7 @@ class _Lane:
 
     def __init__(
         self,
-        open_lane: Callable[[], tuple[MetaWorldEnv, FrameRenderer]],
+        open_lane: Callable[[], tuple[Task, FrameRenderer]],
         jobs: queue.SimpleQueue[_Job | None],
         previous: _Lane | None,
     ) -> None:
@@ -239,7 +240,7 @@ class _Lane:
 
     def _run(
         self,
-        open_lane: Callable[[], tuple[MetaWorldEnv, FrameRenderer]],
+        open_lane: Callable[[], tuple[Task, FrameRenderer]],
         jobs: queue.SimpleQueue[_Job | None],
         previous: _Lane | None,
     ) -> None:
@@ -262,10 +263,26 @@ class _Lane:
             env.close()
 
 
-def _camera_id(mujoco: Any, model: Any, camera: str) -> int:
+FREE_CAMERA = "free"
+"""MuJoCo's default free camera, looking at the whole model from its centre (`mjv_defaultFreeCamera`)."""
+
+DEFAULT_CAMERA = "default"
+"""The model's first camera, or the free camera where the model has none."""
+
+
+def _camera(mujoco: Any, model: Any, camera: str) -> Any:
+    """The camera `update_scene` takes: a named camera's id, or a free `MjvCamera`."""
+    if camera == DEFAULT_CAMERA:
+        if model.ncam:
+            return 0
+        camera = FREE_CAMERA
+    if camera == FREE_CAMERA:
+        free = mujoco.MjvCamera()
+        mujoco.mjv_defaultFreeCamera(model, free)
+        return free
     camera_id = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera))
     if camera_id < 0:
-        names = ", ".join(model.camera(i).name for i in range(model.ncam))
+        names = ", ".join([model.camera(i).name for i in range(model.ncam)] + [FREE_CAMERA])
         raise ValueError(f"no camera {camera!r} in this model; it has {names}")
     return camera_id
 

@@ -30,11 +30,12 @@ class ClipSettings:
     height: int = 224
     """Frame height."""
     camera: str | None = None
-    """MetaWorld camera; None: the task's camera from assets/tasks.json."""
+    """Camera name in the task's model (`free`: MuJoCo's free camera); None: the task's camera from
+    assets/tasks.json or its family's default."""
     fps: float = 20
     """Playback frames per second."""
     quality: bool = False
-    """Keep MetaWorld's shadows, reflections, skybox and multisampling (about 10x slower)."""
+    """Keep the model's shadows, reflections, skybox and multisampling (about 10x slower)."""
     backend: str | None = None
     """GL backend, `egl` or `osmesa`; None: `MUJOCO_GL`, else EGL."""
 

@@ -1,9 +1,10 @@
 """`rune play RUN`: evaluation episodes of a run's latest policy (or of a policy file) as one clip.
 
 Each frame is captioned with the episode's number, its true return so far and, from the step the
-task is first solved, `success`. The episodes are deterministic (the policy's mode) unless
-`--sampled`, on an environment seeded as the run's evaluation environment is, so they are the
-episodes of the run's evaluations (the placements of its first one, in order).
+task is first solved, `success` (for a task that reports success). The episodes are deterministic
+(the policy's mode) unless `--sampled`, on an environment seeded as the run's evaluation
+environment is, so they are the episodes of the run's evaluations (the placements of its first
+one, in order).
 """
 
 from __future__ import annotations
@@ -16,13 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from rune.envs import Goals, MetaWorldEnv
+from rune.envs import Goals
+from rune.families import open_task
 from rune.render.backend import RenderError, select_backend
 from rune.render.captions import GLYPH_HEIGHT, caption_scale, draw_caption
 from rune.render.clips import ClipFormat, EncodeError, encode_frames, write_atomic
 from rune.render.frames import FrameRenderer
 from rune.render.main import SUFFIX_FORMATS, UsageError
 from rune.render.views import task_view
+from rune.tasks import Task
 
 EVAL_SEED_OFFSET = 10_000
 """`rune train` seeds its evaluation environment with the run's seed plus this."""
@@ -45,7 +48,8 @@ class PlaySettings:
     fps: float = 20
     """Playback frames per second."""
     camera: str | None = None
-    """MetaWorld camera; None: the task's camera from assets/tasks.json."""
+    """Camera name in the task's model (`free`: MuJoCo's free camera); None: the task's camera from
+    assets/tasks.json or its family's default."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,15 +58,15 @@ class EpisodeResult:
 
     true_return: float
     """Sum of the task's rewards."""
-    success: bool
-    """Whether the task was ever solved."""
+    success: bool | None
+    """Whether the task was ever solved; None for a task without a success flag."""
     steps: int
     """Steps taken."""
 
 
 def play_frames(
     policy: Callable[[np.ndarray], np.ndarray],
-    env: MetaWorldEnv,
+    env: Task,
     frames: FrameRenderer,
     episodes: int,
     results: list[EpisodeResult],
@@ -81,7 +85,7 @@ def play_frames(
             step = env.step(policy(obs))
             obs, total, success = step.obs, total + step.reward, success or step.success
             steps, done = steps + 1, step.terminated or step.truncated
-        results.append(EpisodeResult(total, success, steps))
+        results.append(EpisodeResult(total, success if env.has_success else None, steps))
 
 
 def caption(frame: np.ndarray, lines: list[str]) -> None:
@@ -109,10 +113,14 @@ def play_main(run_dir: Path | None, out: Path, policy_file: Path | None, setting
         print(f"rune play: error: cannot write {out}: {error.strerror or error}", file=sys.stderr)
         return 1
     for number, result in enumerate(results, 1):
-        outcome = "success" if result.success else "no success"
-        print(f"episode {number}: return {result.true_return:.1f}, {outcome} in {result.steps} steps")
-    solved = sum(result.success for result in results)
-    print(f"wrote {len(results)} episodes ({solved} solved) to {out}")
+        outcome = {True: ", success", False: ", no success", None: ""}[result.success]
+        print(f"episode {number}: return {result.true_return:.1f}{outcome} in {result.steps} steps")
+    if results and results[0].success is None:
+        mean = sum(result.true_return for result in results) / len(results)
+        print(f"wrote {len(results)} episodes (mean return {mean:.1f}) to {out}")
+    else:
+        solved = sum(bool(result.success) for result in results)
+        print(f"wrote {len(results)} episodes ({solved} solved) to {out}")
     return 0
 
 
@@ -144,7 +152,7 @@ def _render(
     from rune.policy import load_policy, policy_of_run
     from rune.trained import read_trained_run
 
-    select_backend()  # before MetaWorld imports mujoco
+    select_backend()  # before any environment imports mujoco
     deterministic = not settings.sampled
     if run_dir is not None:
         run = read_trained_run(run_dir)
@@ -158,7 +166,7 @@ def _render(
     if info.task is None:
         raise UsageError(f"{policy_file} does not say which task it learned, so it cannot be played")
     goals: Goals = "mt1" if info.goals == "mt1" else "paper"
-    with MetaWorldEnv(info.task, seed, info.max_episode_steps, goals) as env:
+    with open_task(info.task, seed, info.max_episode_steps, goals) as env:
         camera = settings.camera or task_view(info.task).camera
         with FrameRenderer(env.model, settings.width, settings.height, camera) as frames:
             played = play_frames(policy, env, frames, settings.episodes, results)

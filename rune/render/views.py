@@ -1,18 +1,27 @@
-"""How each task is shown to labellers: its camera and its question, from assets/tasks.json."""
+"""How each task is shown to labellers: its camera and its question, from assets/tasks.json.
+
+A task the file does not list takes its family's default: MetaWorld's `default` entry, for the
+other families the model's first camera and a generic question. A user's own environment
+(`module:...`) may name both in its class's `metadata` (`rune_camera`, `rune_question`).
+"""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from functools import cache
 from pathlib import Path
 from typing import Any
 
+from rune.tasks import TaskView
+
+__all__ = ["FALLBACK_CAMERA", "TASKS_JSON", "UPSIDE_DOWN_CAMERAS", "TaskView", "task_view"]
+
 _PACKAGE = Path(__file__).resolve().parents[1]
 _PLACES = (_PACKAGE.parent / "assets" / "tasks.json", _PACKAGE / "assets" / "tasks.json")
 TASKS_JSON = next((path for path in _PLACES if path.exists()), _PLACES[0])
-"""Per-task cameras and instructions: one entry per MetaWorld task, plus `default`. It lives in the
-repository's assets/ folder, which a wheel carries as rune/assets."""
+"""Per-task cameras and instructions: one entry per MetaWorld task, plus `default`, and entries for
+the gymnasium and DeepMind Control tasks people label most. It lives in the repository's assets/
+folder, which a wheel carries as rune/assets."""
 
 UPSIDE_DOWN_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
 """MetaWorld cameras whose images come out rotated by 180 degrees."""
@@ -21,25 +30,41 @@ FALLBACK_CAMERA = "corner4"
 """The camera for a task with no entry when the file has no `default` either."""
 
 
-@dataclasses.dataclass(frozen=True)
-class TaskView:
-    """What a labeller sees of one task."""
-
-    camera: str
-    """MetaWorld camera name, for example `corner3`."""
-    instruction: str
-    """The question shown above the pair, for example `Which robot closes the door better?`."""
+OTHER_FAMILIES_CAMERA = "default"
+"""The camera of an unlisted task outside MetaWorld: its model's first camera (gymnasium's and the
+suite's locomotion models call it `track` or `side`, and it follows the robot), else the free one."""
 
 
 def task_view(task: str) -> TaskView:
-    """The task's camera and instruction; the `default` entry (its `{task}` filled in) if unlisted."""
+    """The task's camera and instruction; its family's default (the `{task}` filled in) if unlisted."""
     entries = _entries()
     entry = entries.get(task)
     if entry is not None:
         return entry
+    prefix, colon, name = task.partition(":")
+    if colon:
+        return _other_family_view(prefix, name)
     default = entries.get("default", TaskView(FALLBACK_CAMERA, "Which robot does the {task} task better?"))
     words = task.removesuffix("-v3").replace("-", " ")
     return TaskView(default.camera, default.instruction.replace("{task}", words))
+
+
+def _other_family_view(prefix: str, name: str) -> TaskView:
+    words = name.rsplit(":", 1)[-1] if prefix == "module" else name.rsplit("-v", 1)[0].replace("-", " ")
+    view = TaskView(OTHER_FAMILIES_CAMERA, f"Which robot does the {words} task better?")
+    if prefix != "module":
+        return view
+    from rune.gym_envs import module_metadata
+    from rune.tasks import UnknownTaskError
+
+    try:
+        metadata = module_metadata(name)
+    except UnknownTaskError:
+        return view
+    return TaskView(
+        camera=str(metadata.get("rune_camera", view.camera)),
+        instruction=str(metadata.get("rune_question", view.instruction)),
+    )
 
 
 @cache
