@@ -30,6 +30,10 @@ from rune.types import TaskState
 SUCCESS_KEYS = ("success", "is_success")
 """`info` keys read as the success flag, MetaWorld's and gymnasium's conventions."""
 
+UNLIMITED = 2**62
+"""The episode limit of an environment with no time limit of its own when none is given (a
+renderer's, which never steps): its episodes end only when it terminates."""
+
 GYM_MUJOCO_IDS = (
     "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5", "HumanoidStandup-v5",
     "Swimmer-v5", "Reacher-v5", "Pusher-v5", "InvertedPendulum-v5", "InvertedDoublePendulum-v5",
@@ -55,9 +59,7 @@ class GymMujocoEnv:
         self._rng = np.random.default_rng(seed)
         limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
         limits = [n for n in (limit, max_episode_steps) if n]
-        if not limits:
-            raise UnknownTaskError(f"{task} has no time limit: give --max-episode-steps")
-        self.max_episode_steps = int(min(limits))
+        self.max_episode_steps = int(min(limits, default=UNLIMITED))
         self.obs_dim = _flat_size(task, env.observation_space)
         self.act_dim = len(self._low)
         self.physics_dim = self._state.physics_dim
