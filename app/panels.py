@@ -3,20 +3,49 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 import viser
 import viser.uplot
 
 from app.clips import EvalClip, eval_clip_html
-from app.messages import plain
-from app.runs import METHODS, FormError, FormFamily, family_title, form_families, new_run_config
+from app.messages import ProblemLog, plain
+from app.runs import METHODS, ActiveRun, FormError, FormFamily, family_title, form_families, new_run_config
 from app.stats import Curve, RunSnapshot, pace_text, percent
+from app.trainer_process import TrainerStatus
+from rune.config import TrainConfig
 from rune.store import StoreError
 
-if TYPE_CHECKING:
-    from app.server import App, TrainerStatus
+
+class RunControls(Protocol):
+    """What the Run tab asks of the app (`app.server.App` is it; the panel does not import it, as
+    the server builds the panels)."""
+
+    problems: ProblemLog
+    """Where a failure the page cannot fix is reported."""
+
+    @property
+    def active(self) -> ActiveRun:
+        """The run the app serves now."""
+        ...
+
+    def set_paused(self, paused: bool) -> None:
+        """Pause or continue the trainer."""
+        ...
+
+    def resume_training(self) -> None:
+        """Restart a dead trainer from the run's last checkpoint."""
+        ...
+
+    def start_new_run(self, config: TrainConfig) -> None:
+        """Serve a new run with `config`."""
+        ...
+
+    def export(self, client: viser.ClientHandle, suffix: str, report: Callable[[str], None]) -> None:
+        """Send the run's labels to `client` as a `suffix` file; `report` says how it went."""
+        ...
+
 
 PLOT_ASPECT = 2.0
 
@@ -179,7 +208,7 @@ class ProgressView:
 class ControlsView:
     """The Run tab: the trainer's state, pause and resume, downloads, and a new run."""
 
-    def __init__(self, client: viser.ClientHandle, app: App) -> None:
+    def __init__(self, client: viser.ClientHandle, app: RunControls) -> None:
         self.client, self.app = client, app
         gui = client.gui
         self._trainer = gui.add_markdown("")

@@ -54,6 +54,7 @@ from app.trainer_process import (
     SpawnedTrainer,
     TrainerHandle,
     TrainerLauncher,
+    TrainerStatus,
     config_from_stored,
     describe_exit,
 )
@@ -73,18 +74,6 @@ until the page's stylesheet (`app.page`) fits them to the window."""
 
 TAB_HOLDER = "tab-"
 """How every tab's lease holder id starts (then its client id and a random part)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainerStatus:
-    """The trainer process as the Run panel shows it."""
-
-    text: str
-    """One or two lines of markdown (anything quoted in it passed through `plain`)."""
-    alive: bool
-    """True while a trainer may be running (also when this app does not manage one)."""
-    can_resume: bool
-    """True when it died and can be restarted from the run's last checkpoint."""
 
 
 @dataclasses.dataclass(frozen=True)

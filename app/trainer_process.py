@@ -190,3 +190,15 @@ def describe_exit(code: int) -> str:
 def config_from_stored(stored: Mapping[str, Any], run_dir: Path) -> TrainConfig:
     """Rebuild a run's `TrainConfig` from the copy its store keeps (`RunDir.stored_config`)."""
     return RunDir(run_dir).stored_config(stored)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainerStatus:
+    """The trainer process as the Run panel shows it."""
+
+    text: str
+    """One or two lines of markdown (anything quoted in it passed through `plain`)."""
+    alive: bool
+    """True while a trainer may be running (also when this app does not manage one)."""
+    can_resume: bool
+    """True when it died and can be restarted from the run's last checkpoint."""

@@ -126,3 +126,21 @@ class Schedule:
             return 0
         asked = labels_used + waiting
         return max(0, min(self.queue_max - waiting, self.allowance(env_step) - asked))
+
+
+def advice(config: TrainConfig) -> list[str]:
+    """Settings that are valid but probably not what was meant, a line each: printed when a run
+    starts, never fatal. (Here rather than in `rune.config`, as the notes are about when the
+    schedule asks: the configuration stays below the schedule.)"""
+    notes = []
+    aligned = config.selector == "policy-aligned" or config.hybrid_replay > 0
+    window = config.aligned_episodes * config.max_episode_steps
+    last_ask = Schedule.of(config).last_ask_step()
+    if aligned and config.method != "task-reward" and window >= last_ask:
+        notes.append(
+            f"--aligned-episodes {config.aligned_episodes} episodes of {config.max_episode_steps} steps "
+            f"hold {window} transitions, more than the buffer holds until the last pairs are asked "
+            f"(about step {last_ask}): policy-aligned queries and hybrid replay draw from the whole "
+            f"buffer in this run; fewer --aligned-episodes keep them on the policy's recent behaviour"
+        )
+    return notes

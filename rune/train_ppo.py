@@ -26,9 +26,9 @@ import torch
 
 from rune import metrics
 from rune.config import PPO_METHODS, ConfigError, TrainConfig
+from rune.loop import Labeller, RunLoop
 from rune.ppo import PPO, PPOStats, linear_clip_range
 from rune.store import Store
-from rune.train import Labeller, RunLoop
 
 
 @dataclasses.dataclass(frozen=True)

@@ -10,12 +10,12 @@ import pytest
 import torch
 
 from rune.buffer import BufferSpec, ReplayBuffer
-from rune.config import ConfigError, TeacherConfig, TrainConfig, advice, validate
+from rune.config import ConfigError, TeacherConfig, TrainConfig, validate
 from rune.dataset import export_dataset
 from rune.feedback import FeedbackLoop
 from rune.reward_model import PseudoLabels, RewardEnsemble, TemporalCrop, TrainingPairs, pseudo_label_loss
 from rune.sac import SACConfig
-from rune.schedule import Schedule
+from rune.schedule import Schedule, advice
 from rune.store import Store
 from rune.train import TRAINERS, Trainer, run_training
 from teachers import labeller_for

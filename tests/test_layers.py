@@ -38,3 +38,37 @@ def test_the_check_sees_imports_inside_functions(tmp_path: Path) -> None:
     module = tmp_path / "m.py"
     module.write_text("def f():\n    from app.server import App\n    import teachers.scripted\n")
     assert _imported_packages(module) == {"app", "teachers"}
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _imported_modules(path: Path, known: set[str]) -> set[str]:
+    """The project's modules `path` imports anywhere (functions and TYPE_CHECKING blocks included):
+    `from a.b import c` counts as `a.b.c` where that is a module, else as `a.b`."""
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found |= {
+                f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in known else node.module
+                for a in node.names
+            }
+    return found & known
+
+
+def test_no_two_modules_import_each_other() -> None:
+    paths = [p for package in ("rune", "app", "teachers") for p in sorted((ROOT / package).rglob("*.py"))]
+    known = {_module_name(p) for p in paths}
+    imports = {_module_name(p): _imported_modules(p, known) - {_module_name(p)} for p in paths}
+    # A package's __init__ re-exports its modules, and they may import their siblings through it.
+    circles = {
+        tuple(sorted((a, b)))
+        for a, targets in imports.items()
+        for b in targets
+        if a in imports.get(b, set()) and not (a.startswith(b + ".") or b.startswith(a + "."))
+    }
+    assert sorted(circles) == []
