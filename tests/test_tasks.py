@@ -234,3 +234,29 @@ def test_ones_own_robot_trains_headless_exports_and_renders(tmp_path: Path) -> N
         "wrote query 1" in _rune("render", str(run), "--out", str(tmp_path / "q.gif"), "--query", "1").stdout
     )
     assert (tmp_path / "q.gif").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("task", ["gym:Hopper-v5", DMC_WALKER])
+def test_a_family_without_success_trains_exports_renders_and_shows_return(task: str, tmp_path: Path) -> None:
+    run, small = tmp_path / "run", ["--width", "64", "--height", "64"]
+    _rune("train", "--task", task, *TINY, "--run-dir", str(run))
+    names = {line.split(",")[1] for line in (run / "metrics.csv").read_text().splitlines()[1:]}
+    assert {"eval/return", "train/return", "reward/accuracy"} <= names
+    assert not names & {"eval/success_rate", "train/success"}  # no success flag: return stands for it
+    _rune("export", str(run), "--out", str(tmp_path / "labels.npz"))
+    with np.load(tmp_path / "labels.npz") as labels:
+        assert len(labels["label"]) == 20 and json.loads(str(labels["meta"]))["task"] == task
+    assert (
+        "wrote query 1"
+        in _rune("render", str(run), "--out", str(tmp_path / "q.gif"), "--query", "1", *small).stdout
+    )
+    played = _rune("play", str(run), "--out", str(tmp_path / "p.gif"), "--episodes", "1", *small).stdout
+    assert "mean return" in played and "success" not in played.replace(str(tmp_path), "")
+
+
+def test_the_apps_evaluation_clip_says_return_for_a_task_without_success() -> None:
+    from app.clips import parse_eval_event
+
+    assert parse_eval_event("5 1200 return 35.7") == (5, 1200, "returned 35.7")
+    assert parse_eval_event("5 1200 solved") == (5, 1200, "solved the task")
+    assert parse_eval_event("5 1200 not solved") == (5, 1200, "did not solve the task")
