@@ -97,7 +97,7 @@ class ExperimentConfig:
     out: Path = Path("experiments")
     """Directory of the grid: a run directory per cell, summary.md and curves/."""
     tasks: tuple[str, ...] = ("door-close-v3",)
-    """MetaWorld v3 tasks."""
+    """Tasks, of any family (`door-close-v3`, `gym:HalfCheetah-v5`, `dmc:walker-walk`, `module:...`)."""
     methods: tuple[Method, ...] = ("rune", "pebble")
     """Exploration methods to compare."""
     algos: tuple[Algo, ...] = ("sac",)
@@ -590,7 +590,9 @@ def write_summary(config: ExperimentConfig) -> str:
             f"averaged over its last {FINAL_EVALUATIONS} evaluations ({base.eval_episodes} episodes each, "
             f"every {base.eval_every} environment steps, {base.steps} in all"
             f"{short});"
-            f" training success is the share of training episodes that succeeded over the same span. Each "
+            f" training success is the share of training episodes that succeeded over the same span (a task"
+            f" without a success flag, gymnasium's or the DeepMind Control Suite's, shows – there, and its"
+            f" return is the statistic). Each "
             f"cell is the mean ± sample std over its finished seeds (the Seeds column); teacher "
             f"`{base.teacher.name}`.{also}",
             "",
