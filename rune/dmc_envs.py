@@ -31,13 +31,19 @@ REPLAY_UNSUPPORTED = frozenset({"quadruped-escape", "quadruped-fetch"})
 keep: their segments could not be re-rendered as they were, so they are refused."""
 
 
+B_PREF_TASKS = ("walker-walk", "cheetah-run", "quadruped-walk")
+"""The suite's tasks in B-Pref's benchmark, listed first."""
+
+
 def task_names() -> list[str]:
-    """Every suite task as `domain-task`, for example `walker-walk`; empty without dm_control."""
+    """Every suite task as `domain-task`, B-Pref's first, then the rest in order; empty without
+    dm_control."""
     try:
         from dm_control import suite
     except ImportError:
         return []
-    return sorted(f"{d}-{t}" for d, t in suite.ALL_TASKS if f"{d}-{t}" not in REPLAY_UNSUPPORTED)
+    names = sorted(f"{d}-{t}" for d, t in suite.ALL_TASKS if f"{d}-{t}" not in REPLAY_UNSUPPORTED)
+    return [*B_PREF_TASKS, *(name for name in names if name not in B_PREF_TASKS)]
 
 
 def check_dmc_name(name: str) -> tuple[str, str]:

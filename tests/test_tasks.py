@@ -260,3 +260,19 @@ def test_the_apps_evaluation_clip_says_return_for_a_task_without_success() -> No
     assert parse_eval_event("5 1200 return 35.7") == (5, 1200, "returned 35.7")
     assert parse_eval_event("5 1200 solved") == (5, 1200, "solved the task")
     assert parse_eval_event("5 1200 not solved") == (5, 1200, "did not solve the task")
+
+
+def test_the_new_run_form_offers_every_family_and_takes_their_tasks() -> None:
+    from app.runs import FormError, family_title, form_families, new_run_config
+    from rune.config import TrainConfig
+
+    families = form_families()
+    assert [f.title for f in families] == [
+        "MetaWorld v3", "Gymnasium MuJoCo", "DeepMind Control Suite", "Your own MuJoCo environment",
+    ]  # fmt: skip
+    assert "gym:HalfCheetah-v5" in families[1].names and families[3].example.startswith("module:")
+    assert family_title("gym:Hopper-v5") == "Gymnasium MuJoCo" and family_title("reach-v3") == "MetaWorld v3"
+    config = new_run_config(TrainConfig(), " gym:Hopper-v5 ", "rune", 100, 0.05, 1e-5)
+    assert config.task == "gym:Hopper-v5" and config.resolved_run_dir().name == "gym-Hopper-v5-rune-s0"
+    with pytest.raises(FormError, match="Did you mean gym:Hopper-v5"):
+        new_run_config(TrainConfig(), "gym:Hoper-v5", "rune", 100, 0.05, 1e-5)
