@@ -88,9 +88,9 @@ def _dmc_names() -> list[str]:
 
 
 def _module_check(name: str) -> object:
-    from rune.gym_envs import load_factory
+    from rune.gym_envs import check_module
 
-    return load_factory(name)
+    return check_module(name)
 
 
 def _module_open(name: str, seed: int, limit: int | None, goals: str, view: TaskView) -> Task:

@@ -197,6 +197,13 @@ def open_module(name: str, seed: int, max_episode_steps: int | None, view: TaskV
         raise
 
 
+def check_module(name: str) -> str:
+    """`name` if its factory builds an environment rune can run (built once and closed, so that a
+    form or a command line hears what is wrong before a trainer starts); raises `UnknownTaskError`."""
+    open_module(name, 0, None, TaskView("default", "")).close()
+    return name
+
+
 def load_factory(name: str) -> Callable[[], Any]:
     """The class or function `module:NAME` names, imported (the working directory is importable, as
     for `python -m`); raises `UnknownTaskError` saying what is wrong."""

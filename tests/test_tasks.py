@@ -166,24 +166,17 @@ def test_trial_rewards_leave_the_task_as_it_was(task: str) -> None:
         ("module:no_such_module:Env", "cannot import no_such_module"),
         ("module:examples.two_link_arm", "must name a module and a factory"),
         ("module:examples.two_link_arm:Missing", "no class or function 'Missing'"),
-        ("module:json:dumps", None),  # importable and callable; refused when opened (below)
+        ("module:json:dumps", "failed to build its environment"),  # dumps() needs an argument
+        ("module:gymnasium.envs.classic_control:CartPoleEnv", "is not a MuJoCo environment"),
         ("atari:Pong", "unknown task family 'atari'"),
         ("door-clsoe-v3", "door-close-v3"),
     ],
 )
-def test_bad_task_names_say_what_to_give(task: str, hint: str | None) -> None:
-    if hint is None:
-        check_task(task)
-        return
+def test_bad_task_names_say_what_to_give(task: str, hint: str) -> None:
     with pytest.raises(UnknownTaskError, match=hint):
         check_task(task)
-
-
-def test_a_factory_that_is_not_a_mujoco_environment_is_refused_in_one_line() -> None:
-    with pytest.raises(UnknownTaskError, match="failed to build its environment"):
-        open_task("module:json:dumps", seed=0)  # dumps() needs an argument
-    with pytest.raises(UnknownTaskError, match="is not a MuJoCo environment"):
-        open_task("module:gymnasium.envs.classic_control:CartPoleEnv", seed=0)
+    with pytest.raises(UnknownTaskError, match=hint):
+        open_task(task, seed=0)
 
 
 def test_views_come_from_the_assets_the_family_or_the_users_class() -> None:

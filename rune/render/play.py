@@ -25,7 +25,7 @@ from rune.render.clips import ClipFormat, EncodeError, encode_frames, write_atom
 from rune.render.frames import FrameRenderer
 from rune.render.main import SUFFIX_FORMATS, UsageError
 from rune.render.views import task_view
-from rune.tasks import Task
+from rune.tasks import Task, UnknownTaskError
 
 EVAL_SEED_OFFSET = 10_000
 """`rune train` seeds its evaluation environment with the run's seed plus this."""
@@ -106,7 +106,9 @@ def play_main(run_dir: Path | None, out: Path, policy_file: Path | None, setting
         fmt = _check_arguments(run_dir, out, policy_file, settings)
         results: list[EpisodeResult] = []
         write_atomic(out, _render(run_dir, policy_file, settings, fmt, results))
-    except (UsageError, StoreError, TrainedRunError, WeightsFileError, RenderError, EncodeError) as error:
+    except (
+        UsageError, StoreError, TrainedRunError, WeightsFileError, RenderError, EncodeError, UnknownTaskError,
+    ) as error:  # fmt: skip
         print(f"rune play: error: {error}", file=sys.stderr)
         return 2 if isinstance(error, UsageError) else 1
     except OSError as error:
