@@ -2,8 +2,9 @@
 # Set up the project in .venv: the CPU build of torch first (never a CUDA one), then the project.
 #   scripts/setup.sh          the app and the library
 #   scripts/setup.sh --dev    also tests, lint, type checking, the benchmarks' peers, Hugging Face
-#                             datasets (a test reads an exported Parquet file with it) and Ray (whose
-#                             tests run `rune experiment` on a local Ray instance)
+#                             datasets (a test reads an exported Parquet file with it), Ray (whose
+#                             tests run `rune experiment` on a local Ray instance) and dm_control
+#                             (the DeepMind Control tasks' tests)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
