@@ -133,7 +133,7 @@ class ClipTarget:
     run_id: str
     """The run."""
     task: str
-    """Its MetaWorld task (picks the renderer)."""
+    """Its task, of any family (picks the renderer)."""
     cache: ClipCache
     """Where its clips go."""
 

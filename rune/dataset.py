@@ -79,7 +79,7 @@ class DatasetMeta:
     """Where a dataset came from."""
 
     task: str
-    """MetaWorld task of the segments."""
+    """Task of the segments, with its family prefix (`door-close-v3`, `gym:Hopper-v5`)."""
     segment_length: int
     """Steps per segment, H."""
     run_id: str

@@ -9,7 +9,10 @@ members' standard deviation (RUNE's exploration bonus; 0 by default). The enviro
 stays in `info["true_reward"]`, beside `info["reward_mean"]` and `info["reward_std"]`.
 
 Wrap the raw environment: the ensemble was trained on the observations rune's runs record, so
-observation wrappers (normalisation, frame stacks) go outside this one. Under gymnasium's vector
+observation wrappers (normalisation, frame stacks) go outside this one. rune records actions in
+[-1, 1] whatever the task's bounds, so an environment with other bounds (gymnasium's
+InvertedPendulum, Humanoid, Pusher) goes inside `gymnasium.wrappers.RescaleAction(env, -1.0, 1.0)`
+first. Under gymnasium's vector
 environments each copy wraps its own environment, for example
 `gym.make_vec(..., wrappers=[lambda env: LearnedReward(env, "reward.safetensors")])`, or
 `SyncVectorEnv` / `AsyncVectorEnv` over functions that build wrapped environments; an episode that
