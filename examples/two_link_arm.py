@@ -1,4 +1,4 @@
-"""A robot of your own for rune: a two-link arm that reaches for a target, in 60 lines.
+"""A robot of your own for rune: a two-link arm that reaches for a target, in a page of MJCF and Python.
 
 rune takes any gymnasium environment whose unwrapped object has MuJoCo `model` and `data`
 attributes. This one builds its model from the MJCF below, draws a new target at every reset (a
