@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from store_writer import seed_queries
 
-from rune.config import ConfigError, TeacherConfig, TrainConfig, advice, validate
+from rune.config import ConfigError, TeacherConfig, TrainConfig, validate
 from rune.crowd import RunEstimates
+from rune.schedule import advice
 from rune.store import Store
 from teachers import crowd_teachers, parse_crowd_member, run_crowd
 

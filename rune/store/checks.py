@@ -20,10 +20,20 @@ run inside the claiming transaction of `Store.claim_next`.
 from __future__ import annotations
 
 import sqlite3
-from typing import TYPE_CHECKING
+from collections.abc import Iterable
+from typing import Any, Protocol
 
-if TYPE_CHECKING:
-    from rune.store.store import Store
+
+class Store(Protocol):
+    """The statement helpers of `rune.store.Store` that the checks run inside its transactions
+    (the store calls this module, so this module does not import it)."""
+
+    def _all(self, sql: str, params: Iterable[Any] = ()) -> list[sqlite3.Row]: ...
+
+    def _one(self, sql: str, params: Iterable[Any] = ()) -> sqlite3.Row | None: ...
+
+    def _write(self, sql: str, params: Iterable[Any] = ()) -> sqlite3.Cursor: ...
+
 
 REPEAT_GAP = 5
 """Labels a labeller gives between a pair and its repeat."""
