@@ -295,7 +295,7 @@ class ControlsView:
         self._continue.on_click(lambda _: self._on_pause(False))
         self._message = gui.add_markdown("")
         with gui.add_folder("Download the labels"):
-            for suffix in (".npz", ".jsonl"):
+            for suffix in (".parquet", ".npz", ".jsonl"):
                 button = gui.add_button(f"Download {suffix[1:].upper()}", icon=viser.Icon.DOWNLOAD)
                 button.on_click(self._download_handler(suffix))
         self._labellers = LabellersView(gui, lambda: (app.active.store, app.active.run_id), app.problems)

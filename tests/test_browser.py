@@ -458,17 +458,25 @@ def test_a_forgotten_tab_gives_its_pair_back_within_the_lease_time(
         app.stop()
 
 
-def test_the_labels_download_as_jsonl(ada: Any, served: tuple[App, FakeLauncher]) -> None:
+@pytest.mark.parametrize("suffix", [".jsonl", ".parquet"])
+def test_the_labels_download_as_jsonl_and_parquet(
+    ada: Any, served: tuple[App, FakeLauncher], suffix: str
+) -> None:
     ada.get_by_role("tab", name="Run").click()
     with ada.expect_download(timeout=30_000) as download:
-        ada.get_by_role("button", name="Download JSONL", exact=True).click()
+        ada.get_by_role("button", name=f"Download {suffix[1:].upper()}", exact=True).click()
     path = download.value.path()
     # viser says "Received demo.jsonl" over the side panel's tabs and keeps it while the mouse
     # rests on it; moved away, it closes by itself and the tabs are free again.
     ada.mouse.move(VIEWPORT["width"] // 2, VIEWPORT["height"] - 1)
-    ada.get_by_text("Received demo.jsonl").wait_for(state="hidden", timeout=15_000)
-    records = [json.loads(line) for line in Path(path).read_text().splitlines()]
-    assert download.value.suggested_filename == "demo.jsonl"
+    ada.get_by_text(f"Received demo{suffix}").wait_for(state="hidden", timeout=15_000)
+    if suffix == ".jsonl":
+        records = [json.loads(line) for line in Path(path).read_text().splitlines()]
+    else:
+        import pyarrow.parquet as pq
+
+        records = pq.read_table(path, columns=["query_id", "annotator"]).to_pylist()
+    assert download.value.suggested_filename == f"demo{suffix}"
     assert {r["query_id"] for r in records} == set(labels(served[0]))
     assert {r["annotator"] for r in records} >= {"Ada Lovelace", "bob", "cyd"}
 
