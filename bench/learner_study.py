@@ -24,7 +24,7 @@ import math
 import statistics
 from pathlib import Path
 
-from sac_profiles import first_solved, mean_std
+from sac_profiles import first_solved, mean_std, plot
 
 from rune import metrics
 from rune.experiment import FinalResult, read_metrics
@@ -108,44 +108,6 @@ def table(arms: dict[str, list[Run]], step_ms: dict[str, float], by: int) -> lis
     return lines
 
 
-def plot(arms: dict[str, list[Run]], step_ms: dict[str, float], title: str, path: Path) -> None:
-    """Success against env steps and against idle-machine minutes, mean ± std over seeds."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
-    fig.suptitle(title)
-    for arm, runs in arms.items():
-        per_step: dict[int, list[float]] = {}
-        for run in runs:
-            for step, value in run.metrics.get(metrics.EVAL_SUCCESS, {}).items():
-                per_step.setdefault(step, []).append(value)
-        steps = sorted(per_step)
-        mean = [statistics.mean(per_step[s]) for s in steps]
-        std = [statistics.pstdev(per_step[s]) for s in steps]
-        style = "--" if arm.startswith("sb3") else "-"
-        ms = step_ms.get(arm)
-        for ax, scale in ((axes[0], 1.0), (axes[1], None if ms is None else ms / 1e3 / 60)):
-            if scale is None:
-                continue
-            x = [s * scale for s in steps]
-            (line,) = ax.plot(x, mean, style, label=f"{arm} ({len(runs)} seeds)")
-            low = [m - d for m, d in zip(mean, std, strict=True)]
-            high = [m + d for m, d in zip(mean, std, strict=True)]
-            ax.fill_between(x, low, high, color=line.get_color(), alpha=0.12, linewidth=0)
-    axes[0].set(xlabel="environment steps", ylabel="success rate (10 episodes)")
-    axes[1].set(xlabel="minutes of one run alone on the idle machine", ylabel="success rate (10 episodes)")
-    for ax in axes:
-        ax.set_ylim(-0.05, 1.05)
-        ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc="best", fontsize="small")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True)
@@ -166,13 +128,9 @@ def main() -> None:
     print("\n".join(table(arms, step_ms, by)))
     candidates = {a: r for a, r in arms.items() if a != args.baseline and a not in args.peers}
     print(f"\nThe rule's order of the candidates: {', '.join(rank(candidates, step_ms, by))}")
-    plot(
-        arms,
-        step_ms,
-        f"{args.task}, task reward: success rate, mean ± std over seeds",
-        args.out / "curves.png",
-    )
-    print(f"\n![curves]({args.out / 'curves.png'})")
+    title = f"{args.task}, task reward: success rate, mean ± std over seeds"
+    series = {arm: [run.metrics for run in runs] for arm, runs in arms.items()}
+    plot(series, step_ms, args.out / "curves.png", title, dashed=tuple(args.peers))
 
 
 if __name__ == "__main__":

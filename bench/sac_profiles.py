@@ -97,15 +97,22 @@ def main() -> None:
     plot(runs, step_ms, args.out / "curves.png")
 
 
-def plot(runs: dict[str, list[dict[str, dict[int, float]]]], step_ms: dict[str, float], path: Path) -> None:
-    """Success rate against env steps and against idle-machine seconds, mean ± std over seeds."""
+def plot(
+    runs: dict[str, list[dict[str, dict[int, float]]]],
+    step_ms: dict[str, float],
+    path: Path,
+    title: str = "door-close-v3, SAC on the task reward: success rate (mean ± std over seeds)",
+    dashed: tuple[str, ...] = (),
+) -> None:
+    """Success rate against env steps and against idle-machine minutes, mean ± std over seeds, a
+    line per profile (`dashed`: those drawn dashed, the peers of another library)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
-    fig.suptitle("door-close-v3, SAC on the task reward: success rate (mean ± std over seeds)")
+    fig.suptitle(title)
     for profile, series in runs.items():
         per_step: dict[int, list[float]] = {}
         for one in series:
@@ -119,12 +126,14 @@ def plot(runs: dict[str, list[dict[str, dict[int, float]]]], step_ms: dict[str, 
             if scale is None:
                 continue
             x = [s * scale for s in steps]
-            (line,) = ax.plot(x, mean, label=profile)
+            (line,) = ax.plot(
+                x, mean, "--" if profile in dashed else "-", label=f"{profile} ({len(series)} seeds)"
+            )
             low = [m - d for m, d in zip(mean, std, strict=True)]
             high = [m + d for m, d in zip(mean, std, strict=True)]
             ax.fill_between(x, low, high, color=line.get_color(), alpha=0.15, linewidth=0)
-    axes[0].set(xlabel="environment steps", ylabel="success rate")
-    axes[1].set(xlabel="minutes of one run alone on an idle 2-core machine", ylabel="success rate")
+    axes[0].set(xlabel="environment steps", ylabel="success rate (10 episodes)")
+    axes[1].set(xlabel="minutes of one run alone on the idle machine", ylabel="success rate (10 episodes)")
     for ax in axes:
         ax.set_ylim(-0.05, 1.05)
         ax.grid(alpha=0.3)
