@@ -202,12 +202,18 @@ class ReplayBuffer:
         atomic_write(path, lambda tmp: np.savez(tmp, counters=counters, **arrays, **tasks), suffix=".tmp.npz")  # type: ignore[arg-type]
 
     def load(self, path: Path) -> None:
-        """Read a buffer written by `save` into this one (same spec)."""
+        """Read a buffer written by `save` into this one: of the same spec, or of a smaller capacity
+        that never overwrote a transition (a run resumed to train longer)."""
         with np.load(path) as data:
             counters = [int(x) for x in data["counters"]]
             cursor, size, total, capacity = counters[:4]
-            if capacity != self.spec.capacity:
-                raise ValueError(f"buffer file holds capacity {capacity}, expected {self.spec.capacity}")
+            if capacity > self.spec.capacity or (capacity < self.spec.capacity and total > size):
+                raise ValueError(
+                    f"buffer file holds capacity {capacity} ({total} transitions added), which does "
+                    f"not fit a buffer of {self.spec.capacity}"
+                )
+            if capacity < self.spec.capacity:
+                cursor = size  # it never wrapped: the next transition goes after the last
             for name in self.FIELDS:
                 if name in data:  # files written before `reward_version` existed lack it
                     getattr(self, name)[:size] = data[name]

@@ -659,14 +659,18 @@ def _check(config: ExperimentConfig) -> None:
 
 def _pending(config: ExperimentConfig) -> tuple[list[TrainConfig], int]:
     """Configs of the cells still to train (directories of runs that cannot resume are cleared) and
-    the number already finished."""
+    the number already finished. A finished cell of fewer steps than `--base.steps` resumes and
+    trains on to them."""
     todo, finished = [], 0
     for cell in grid(config):
         run_dir = cell.run_dir(config.out)
         state = cell_state(run_dir)
         if state == "finished":
-            finished += 1
-            continue
+            stored = RunDir(run_dir).stored_config(RunDir(run_dir).stored_run().config)
+            if stored.steps >= cell_config(config, cell, resume=False).steps:
+                finished += 1
+                continue
+            state = "resume"
         if state == "restart":
             print(f"rune experiment: {run_dir} stopped before its first checkpoint: starting it again")
             shutil.rmtree(run_dir)

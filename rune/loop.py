@@ -265,7 +265,9 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         if self.continuous:
             self.store.close_open_sessions(self.run_id)  # the run learns from no more labels
         if p.next_eval_step != p.env_step + c.eval_every:  # not evaluated at this very step
+            due = p.next_eval_step
             self.evaluate()
+            p.next_eval_step = due  # on the run's grid still: trained on longer, it evaluates there
         self.save_checkpoint()
         self.set_phase("done")
 

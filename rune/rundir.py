@@ -132,7 +132,10 @@ class RunDir:
 
     def resumed_config(self, given: TrainConfig, stored: Mapping[str, Any], flags: str = "--") -> TrainConfig:
         """What a resume of this run trains with: the stored configuration, with the options of
-        `given` that may change mid-run (`SAFE_ON_RESUME`).
+        `given` that may change mid-run (`SAFE_ON_RESUME`), and `given`'s `steps` where it is more
+        than the stored ones: the run, finished or not, trains on to that length (what depends on
+        the length, the continuous schedule's pace and PPO's clip decay, stretches to it from where
+        the run stands).
 
         Args:
             given: The configuration the resume was asked with.
@@ -146,14 +149,17 @@ class RunDir:
         """
         config = self.stored_config(stored)
         changed = config_changes(config, given)
+        if given.steps > config.steps:
+            del changed["steps"]
         if changed:
             said = "; ".join(f"{flags}{name} {was}, not {now}" for name, (was, now) in changed.items())
             raise ConfigError(
-                f"{self.path} was started with {said}: --resume continues a run as it was started, so "
-                "drop those options (or start a new run in a new --run-dir)"
+                f"{self.path} was started with {said}: --resume continues a run as it was started (only "
+                "longer, with more --steps), so drop those options (or start a new run in a new --run-dir)"
             )
         safe = {name: getattr(given, name) for name in SAFE_ON_RESUME}
-        return dataclasses.replace(config, **safe, run_dir=self.path, resume=True)
+        steps = max(config.steps, given.steps)
+        return dataclasses.replace(config, **safe, steps=steps, run_dir=self.path, resume=True)
 
 
 SAFE_ON_RESUME = ("threads", "threads_when_spent", "progress", "device")

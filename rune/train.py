@@ -168,7 +168,12 @@ def _open_run(config: TrainConfig, store: Store) -> tuple[str, TrainConfig]:
     if config.resume:
         if run is None or not checkpointed:
             raise StoreError(f"nothing to resume in {config.resolved_run_dir()}: start it without --resume")
-        return run_id, files.resumed_config(config, run.config)
+        resumed = files.resumed_config(config, run.config)
+        started = files.stored_config(run.config).steps
+        if resumed.steps > started:  # trained on to a new length: the store says so from now on
+            note = f"trained on to {resumed.steps} steps (started for {started})"
+            store.set_run_config(run_id, {**run.config, "steps": resumed.steps}, note)
+        return run_id, resumed
     if run is not None and not checkpointed and store.last_session(run_id) is None:
         # Killed before its first checkpoint: nothing was trained or asked, so it starts afresh.
         store.set_run_status(run_id, "running")

@@ -21,6 +21,8 @@ import torch
 from test_faults import TINY
 
 from app.cli import main
+from rune import metrics
+from rune.experiment import read_metrics
 from rune.store import Store
 
 CELL = "rune-f20-s0"
@@ -82,12 +84,51 @@ def test_resume_with_only_the_run_dir_continues_the_stored_run(
 def test_resume_refuses_options_that_differ_from_the_stored_run_and_leaves_it_as_it_was(
     run_dir: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    args = ["train", "--resume", "--run-dir", str(run_dir), "--steps", "900", "--sac.hidden", "64"]
+    args = ["train", "--resume", "--run-dir", str(run_dir), "--sac.hidden", "64", "--steps", "200"]
     code, err = _rune(capsys, *args, "--seed", "0", "--no-progress")  # as stored, and safe: not named
     assert code == 2 and len(err.splitlines()) == 1, err
-    assert "--steps 300, not 900" in err and "--sac.hidden 32, not 64" in err, err
+    assert "--sac.hidden 32, not 64" in err and "--steps 300, not 200" in err, err  # longer, never shorter
     assert "--seed" not in err and "--no-progress" not in err and "new --run-dir" in err, err
     assert _run(run_dir) == ("running", None)
+
+
+def _evaluations(run_dir: Path) -> dict[int, float]:
+    return read_metrics(run_dir / "metrics.csv")[metrics.EVAL_RETURN]
+
+
+def test_a_finished_run_trains_on_to_more_steps_on_the_grid_of_one_run_of_that_length(
+    trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    longer = tmp_path / "longer" / CELL
+    shutil.copytree(trained, longer)
+    code, err = _rune(capsys, "train", "--resume", "--run-dir", str(longer), "--steps", "700")
+    assert code == 0, err
+    # Through its feedback sessions to the new end, evaluated where one run of 700 steps is (its
+    # own end's evaluation, at 300, did not move the grid), with its buffer grown to hold them all.
+    assert set(_evaluations(longer)) == {300, 350, 700}
+    assert np.load(longer / "buffer.npz")["counters"][1] == 700
+    with Store.open(longer) as store:
+        run = store.runs()[0]
+        assert (run.status, run.config["steps"]) == ("finished", 700)
+        assert [e.message for e in store.events(CELL, "extended")] == [
+            "trained on to 700 steps (started for 300)"
+        ]
+        assert store.count_labels(CELL) > 0  # the sessions after pre-training asked and learned
+
+
+def test_a_grid_trains_its_finished_cells_on_to_a_longer_base(
+    trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "grid"
+    shutil.copytree(trained, out / "reach-v3" / CELL)
+    per_cell = {"--task", "reach-v3", "--feedback", "20", "--teacher", "oracle"}
+    base = [a.replace("--", "--base.", 1) for a in TINY if a not in per_cell]
+    grid = ["experiment", "--out", str(out), "--tasks", "reach-v3", "--methods", "rune", "--feedback", "20"]
+    code, err = _rune(capsys, *grid, "--seeds", "0", *base, "--base.steps", "300")
+    assert code == 0 and max(_evaluations(out / "reach-v3" / CELL)) == 300, err  # finished as it is
+    code, err = _rune(capsys, *grid, "--seeds", "0", *base, "--base.steps", "500")
+    assert code == 0, err
+    assert max(_evaluations(out / "reach-v3" / CELL)) == 500
 
 
 def test_experiment_resume_refuses_a_changed_base_before_training_anything(
@@ -103,9 +144,9 @@ def test_experiment_resume_refuses_a_changed_base_before_training_anything(
     grid = ["experiment", "--out", str(out), "--tasks", "reach-v3", "--methods", "rune", "--feedback", "20"]
     grid += ["--seeds", "0", *base]
     start = time.monotonic()
-    code, err = _rune(capsys, *grid, "--base.steps", "900")
+    code, err = _rune(capsys, *grid, "--base.sac.hidden", "64")
     assert code == 2 and len(err.splitlines()) == 1, err
-    assert "--base.steps 300, not 900" in err and CELL in err, err
+    assert "--base.sac.hidden 32, not 64" in err and CELL in err, err
     assert time.monotonic() - start < 10  # refused before any worker started
     with Store.open(cell) as store:
         assert store.runs()[0].status == "running"

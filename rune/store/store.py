@@ -357,6 +357,13 @@ class Store:
             raise ValueError(f"status must be one of {', '.join(RUN_STATUSES)}, got {status!r}")
         self._update_run(run_id, "status = ?", [status])
 
+    def set_run_config(self, run_id: str, config: Mapping[str, Any], note: str) -> None:
+        """Replace the run's stored configuration, with an `extended` event saying why (`note`):
+        a resume that trains the run longer than it was started for."""
+        with self.transaction():
+            self._update_run(run_id, "config = ?", [json.dumps(dict(config), sort_keys=True)])
+            self.add_event(run_id, "extended", note)
+
     def heartbeat(self, run_id: str) -> None:
         """Record that the trainer is alive now."""
         self._update_run(run_id, "heartbeat = ?", [_iso(time.time())])
