@@ -437,6 +437,19 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             self.progress.awaiting = None if self.continuous else last
         # A new episode starts on resume: the interrupted one is cut off where the buffer ends.
         self.progress.episode += 1
+        self._replay_resets()
+
+    def _replay_resets(self) -> None:
+        """Put both tasks' generators where the run left them by making again the resets they made
+        (one per episode started, one per evaluation episode logged up to the checkpoint): a
+        resumed run then meets the placements an uninterrupted one would, not its first episodes'
+        again. A reset costs milliseconds; a run of 500k steps makes about 6000."""
+        p, c = self.progress, self.config
+        evaluations = sum(m.step <= p.env_step for m in self.store.metrics(self.run_id, metrics.EVAL_RETURN))
+        for _ in range(p.episode):
+            self.env.reset()
+        for _ in range(evaluations * c.eval_episodes):
+            self.eval_env.reset()
 
     def feedback_session(self) -> None:
         """Ask a session's queries and learn from their answers."""

@@ -23,6 +23,7 @@ from test_faults import TINY
 from app.cli import main
 from rune import metrics
 from rune.experiment import read_metrics
+from rune.families import open_task
 from rune.store import Store
 
 CELL = "rune-f20-s0"
@@ -106,7 +107,17 @@ def test_a_finished_run_trains_on_to_more_steps_on_the_grid_of_one_run_of_that_l
     # Through its feedback sessions to the new end, evaluated where one run of 700 steps is (its
     # own end's evaluation, at 300, did not move the grid), with its buffer grown to hold them all.
     assert set(_evaluations(longer)) == {300, 350, 700}
-    assert np.load(longer / "buffer.npz")["counters"][1] == 700
+    with np.load(longer / "buffer.npz") as buffer:
+        assert buffer["counters"][1] == 700
+        # The first episode after the resume (episode 4: three ran, the fourth was cut off at the
+        # checkpoint) is placed by the fifth reset of the run's generator, not by its first again.
+        placed = {e: buffer[f"task_{e}_target_pos"] for e in range(7) if f"task_{e}_target_pos" in buffer}
+    with open_task("reach-v3", seed=0, max_episode_steps=100) as fresh:
+        resets = [(fresh.reset(), fresh.task_state)[1] for _ in range(5)]
+    assert resets[0] is not None and resets[4] is not None
+    np.testing.assert_array_equal(placed[0], resets[0].target_pos)
+    np.testing.assert_array_equal(placed[4], resets[4].target_pos)
+    assert not np.array_equal(placed[4], placed[0])
     with Store.open(longer) as store:
         run = store.runs()[0]
         assert (run.status, run.config["steps"]) == ("finished", 700)
