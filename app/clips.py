@@ -432,7 +432,7 @@ def clip_html(query_id: int, clip: bytes, speed: float, nonce: int, alt: str) ->
 
 def eval_clip_html(clip: EvalClip) -> str:
     """The latest evaluation episode as a looping, muted `<video>` (or GIF) with a caption."""
-    alt = f"The robot's latest evaluation episode, at environment step {clip.env_step:,}: {clip.outcome}."
+    alt = f"The robot's latest evaluation episode, at environment step {clip.env_step:,}: it {clip.outcome}."
     media, _ = _media(clip.clip, "rune-eval", alt)
     note = f"evaluation at step {clip.env_step:,}: {clip.outcome} (shown at {EVAL_STRIDE}x)"
     note_style = f"color:{NOTE_COLOUR};font-size:0.85em;margin-top:2px"

@@ -37,7 +37,7 @@ from app.stats import (
 from app.trainer_process import SpawnedTrainer, config_from_stored, describe_exit
 from rune import metrics
 from rune.config import TeacherConfig, TrainConfig
-from rune.envs import MetaWorldEnv
+from rune.families import open_task
 from rune.rundir import RunLock, RunLockedError
 from rune.schedule import Schedule
 from rune.store import LabelledQuery, Metric, NewQuery, Store, StoreError
@@ -49,11 +49,11 @@ TASK = "door-close-v3"
 # A run as the trainer leaves it when a feedback session opens.
 
 
-def rollout_segments(steps: int = 60, length: int = 10, seed: int = 0) -> list[Segment]:
-    """Consecutive `length`-step segments of one random-action MetaWorld episode."""
+def rollout_segments(steps: int = 60, length: int = 10, seed: int = 0, task: str = TASK) -> list[Segment]:
+    """Consecutive `length`-step segments of one random-action episode of `task` (of any family)."""
     rng = np.random.default_rng(seed)
     rows = []
-    with MetaWorldEnv(TASK, seed=seed) as env:
+    with open_task(task, seed=seed, max_episode_steps=max(steps, 500)) as env:
         obs = env.reset()
         for _ in range(steps):
             physics = env.physics_state()

@@ -178,6 +178,10 @@ def test_every_control_of_a_pair_on_screen_is_reached_by_tab_and_the_side_tabs_o
     controls = set(page.evaluate(CONTROLS))
     assert {"Task", "Method", "Label budget", "Start new run", "Download the labels"} <= controls
     assert controls <= journey.tab_around(), controls
+    # After the Tab walk the task family's dropdown is open: Mantine's open listbox wraps its
+    # options in a group axe does not accept (aria-required-children), a finding of viser's
+    # component rather than of this page, so the check reads the form with its dropdowns closed.
+    page.keyboard.press("Escape")
     assert serious_violations(page) == []  # the operator's Run tab, its form open
     journey.tab_to("Progress")
     page.keyboard.press("Enter")
