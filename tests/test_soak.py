@@ -36,6 +36,7 @@ def test_a_short_soak_loses_no_label_and_keeps_every_tab_usable(tmp_path: Path) 
         pairs=120,
         phase_timeout=60,
         warmup=100,
+        page_seconds=10.0,  # usable, not fast: the 3 s target is the benchmark's, on idle cores
     )
     lines: list[str] = []
     result = run_soak(config, tmp_path, report=lines.append)
