@@ -160,9 +160,13 @@ def open_gym(name: str, seed: int, max_episode_steps: int | None, view: TaskView
     import gymnasium
 
     check_gym_id(name)
-    env = gymnasium.make(name)
+    return _adopt(f"gym:{name}", gymnasium.make(name), seed, max_episode_steps, view)
+
+
+def _adopt(task: str, env: Any, seed: int, max_episode_steps: int | None, view: TaskView) -> GymMujocoEnv:
+    """`env` as the task `task`, closed if it cannot be one."""
     try:
-        return GymMujocoEnv(f"gym:{name}", env, seed, max_episode_steps, view)
+        return GymMujocoEnv(task, env, seed, max_episode_steps, view)
     except BaseException:
         env.close()
         raise
@@ -190,11 +194,7 @@ def open_module(name: str, seed: int, max_episode_steps: int | None, view: TaskV
         raise UnknownTaskError(
             f"module:{name} failed to build its environment: {type(error).__name__}: {error}"
         ) from None
-    try:
-        return GymMujocoEnv(f"module:{name}", env, seed, max_episode_steps, view)
-    except BaseException:
-        env.close()
-        raise
+    return _adopt(f"module:{name}", env, seed, max_episode_steps, view)
 
 
 def check_module(name: str) -> str:
