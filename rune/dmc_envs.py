@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from rune.tasks import MujocoState, Step, TaskView, UnknownTaskError, scale_action
+from rune.tasks import MujocoState, Step, StoredPhysics, TaskView, UnknownTaskError, scale_action
 from rune.types import TaskState
 
 ACTION_REPEAT = 1
@@ -69,7 +69,7 @@ def check_dmc_name(name: str) -> tuple[str, str]:
     return domain, task
 
 
-class DmcEnv:
+class DmcEnv(StoredPhysics):
     """One DeepMind Control Suite task, stepped, stored and replayed as a `Task`.
 
     The suite draws each episode's initial state from the `RandomState` it was seeded with, so the
@@ -133,14 +133,6 @@ class DmcEnv:
             terminated=bool(terminated),
             truncated=not terminated and (time_step.last() or self._steps >= self.max_episode_steps),
         )
-
-    def physics_state(self) -> np.ndarray:
-        """The current full physics state, (physics_dim,) float64."""
-        return self._state.physics_state()
-
-    def restore(self, task_state: TaskState, physics: np.ndarray) -> None:
-        """Put the simulation exactly where a stored step was (for rendering or observing it)."""
-        self._state.restore(task_state, physics)
 
     def observation_at(
         self, task_state: TaskState, physics: np.ndarray, previous_physics: np.ndarray | None

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from rune.tasks import MujocoState, Step, TaskView, UnknownTaskError, scale_action
+from rune.tasks import MujocoState, Step, StoredPhysics, TaskView, UnknownTaskError, scale_action
 from rune.types import TaskState
 
 SUCCESS_KEYS = ("success", "is_success")
@@ -41,7 +41,7 @@ GYM_MUJOCO_IDS = (
 """Gymnasium's MuJoCo tasks (v5): the ones the new-run form lists; any other registered id works too."""
 
 
-class GymMujocoEnv:
+class GymMujocoEnv(StoredPhysics):
     """A gymnasium environment over a MuJoCo model, stepped, stored and replayed as a `Task`.
 
     Each reset seeds gymnasium from this object's own generator (seeded once), so the same seed
@@ -95,14 +95,6 @@ class GymMujocoEnv:
             terminated=bool(terminated),
             truncated=not terminated and (bool(truncated) or self._steps >= self.max_episode_steps),
         )
-
-    def physics_state(self) -> np.ndarray:
-        """The current full physics state, (physics_dim,) float64."""
-        return self._state.physics_state()
-
-    def restore(self, task_state: TaskState, physics: np.ndarray) -> None:
-        """Put the simulation exactly where a stored step was (for rendering or observing it)."""
-        self._state.restore(task_state, physics)
 
     def observation_at(
         self, task_state: TaskState, physics: np.ndarray, previous_physics: np.ndarray | None

@@ -216,3 +216,18 @@ def scale_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.nd
     """An action in [-1, 1] (clipped there first) mapped affinely onto [low, high], float64."""
     unit = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
     return low + (unit + 1.0) * 0.5 * (high - low)
+
+
+class StoredPhysics:
+    """`physics_state` and `restore` through the task's `MujocoState` (`_state`), for the families
+    over a plain MuJoCo simulation (gymnasium's, the suite's, one's own)."""
+
+    _state: MujocoState
+
+    def physics_state(self) -> np.ndarray:
+        """The current full physics state, (physics_dim,) float64."""
+        return self._state.physics_state()
+
+    def restore(self, task_state: TaskState, physics: np.ndarray) -> None:
+        """Put the simulation exactly where a stored step was (for rendering or observing it)."""
+        self._state.restore(task_state, physics)
