@@ -1,11 +1,12 @@
 """Peers of the learner study: Stable-Baselines3's SAC and sb3-contrib's CrossQ on door-close-v3.
 
-    .venv/bin/python bench/learner_peers.py --algo sb3-sac|sb3-crossq --seeds 0 1 2 \\
+    .venv/bin/python bench/learner_peers.py --algo sb3-sac|sb3-crossq|sb3-crossq-256 --seeds 0 1 2 \\
       [--steps 30000] [--task door-close-v3] [--out experiments/learners/screen]
 
-Each runs at its library's defaults (what a user would pick instead of ours) on the project's own
-`MetaWorldEnv` in the paper's protocol (a fresh goal placement every reset, goal hidden, 500-step
-episodes ending in truncation), wrapped as a gymnasium environment, with one torch thread. Every
+Each runs at its library's defaults (what a user would pick instead of ours; `sb3-crossq-256` at
+our `crossq` arm's sizes instead) on the project's own `MetaWorldEnv` in the paper's protocol (a
+fresh goal placement every reset, goal hidden, 500-step episodes ending in truncation), wrapped as
+a gymnasium environment, with one torch thread. Every
 2.5k steps it evaluates 10 deterministic episodes on a second environment seeded as `rune train`'s
 evaluation environment is (seed + 10000), and writes `eval/success_rate`, `eval/return` and
 `time/seconds` rows to OUT/ALGO/TASK/s{SEED}/metrics.csv in the format `rune experiment` writes, so
@@ -61,14 +62,22 @@ def evaluate(model: Any, env: MetaWorldEnv) -> tuple[float, float]:
     return float(np.mean(successes)), float(np.mean(returns))
 
 
+ALGOS = ("sb3-sac", "sb3-crossq", "sb3-crossq-256")
+"""`sb3-sac` and `sb3-crossq` at their libraries' defaults; `sb3-crossq-256` is sb3-contrib's CrossQ
+with this project's `crossq` arm's sizes (256x3 actor and critics, where its default critic is
+1024x2), the same algorithm at about the same cost per step as ours."""
+
+
 def make_model(algo: str, env: gym.Env, seed: int) -> Any:  # type: ignore[type-arg]
+    """SB3's model for `algo` (one of `ALGOS`) on `env`."""
     if algo == "sb3-sac":
         from stable_baselines3 import SAC
 
         return SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
     from sb3_contrib import CrossQ
 
-    return CrossQ("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
+    sizes = {"net_arch": {"pi": [256] * 3, "qf": [256] * 3}} if algo == "sb3-crossq-256" else None
+    return CrossQ("MlpPolicy", env, policy_kwargs=sizes, seed=seed, device="cpu", verbose=0)
 
 
 def finished(run_dir: Path, steps: int) -> bool:
@@ -112,7 +121,7 @@ def run(algo: str, task: str, seed: int, steps: int, out: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--algo", choices=("sb3-sac", "sb3-crossq"), required=True)
+    parser.add_argument("--algo", choices=ALGOS, required=True)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=30_000)
     parser.add_argument("--task", default="door-close-v3")

@@ -1,23 +1,23 @@
-"""Stable-Baselines3's SAC learning a task from a reward fitted to a run's labels, beside SB3 on the
-task's own reward (issue 27's benchmark: the learned reward used outside rune).
+"""A Stable-Baselines3 learner learning a task from a reward fitted to a run's labels, beside the same
+learner on the task's own reward (issue 27's benchmark: the learned reward used outside rune).
 
     .venv/bin/rune export runs/door-close-v3-rune-s0 --out door-close.parquet
     .venv/bin/python bench/sb3_learned_reward.py --labels door-close.parquet --seeds 0 1 2 \\
-      [--steps 100000] [--task door-close-v3] [--out experiments/sb3-learned-reward] \
-      [--task-runs experiments/learners/screen/sb3-sac]
+      [--algo sb3-sac] [--steps 100000] [--task door-close-v3] \\
+      [--out experiments/sb3-learned-reward] [--task-runs experiments/learners/screen/sb3-sac]
 
 For each seed, `rune fit-reward`'s defaults (3 members, 10% of the pairs held out) fit a reward to
-the labels with that seed (OUT/rewards/sSEED.safetensors), and two arms train SB3's SAC at its
-defaults for `--steps` on the project's `MetaWorldEnv` in the paper's protocol (the gymnasium
-adapter of bench/learner_peers.py, one torch thread): `learned` through
-`rune.wrappers.LearnedReward` on that reward, `task` on the environment's reward. Every 2.5k steps
-each evaluates 10 deterministic episodes by the task's success and return on a second environment
-seeded as `rune train`'s evaluation environment is (seed + 10000), into
-OUT/ARM/TASK/sSEED/metrics.csv in the format `rune experiment` writes. `--task-runs DIR` reads the
-`task` arm from DIR/TASK/sSEED instead of training it: the learner study's `sb3-sac` peer runs
-(bench/learner_peers.py) are that arm, run the same way. The summary gives each arm's final success
-rate and return in the results protocol (the mean of the last 3 evaluations), mean ± std over its
-seeds. A run that did not finish starts again.
+the labels with that seed (OUT/rewards/sSEED.safetensors), and two arms train `--algo` (SB3's SAC at
+its defaults, or sb3-contrib's CrossQ: bench/learner_peers.py's `ALGOS`) for `--steps` on the
+project's `MetaWorldEnv` in the paper's protocol (the gymnasium adapter of bench/learner_peers.py,
+one torch thread): `learned` through `rune.wrappers.LearnedReward` on that reward, `task` on the
+environment's reward. Every 2.5k steps each evaluates 10 deterministic episodes by the task's
+success and return on a second environment seeded as `rune train`'s evaluation environment is
+(seed + 10000), into OUT/ALGO/ARM/TASK/sSEED/metrics.csv in the format `rune experiment` writes.
+`--task-runs DIR` reads the `task` arm from DIR/TASK/sSEED instead of training it: the learner
+study's peer runs of the same algorithm (bench/learner_peers.py) are that arm, run the same way.
+The summary gives each arm's final success rate and return in the results protocol (the mean of
+the last 3 evaluations), mean ± std over its seeds. A run that did not finish starts again.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from learner_peers import MetaWorldGym, finished, learn_and_evaluate
+from learner_peers import ALGOS, MetaWorldGym, finished, learn_and_evaluate, make_model
 
 from rune.experiment import FinalResult, read_metrics
 from rune.offline import FitRewardConfig, fit_reward_main, read_reward
@@ -51,19 +51,16 @@ def fitted_reward(labels: Path, task: str, seed: int, out: Path) -> Path:
     return path
 
 
-def run(arm: str, task: str, seed: int, steps: int, out: Path, reward: Path) -> None:
+def run(algo: str, arm: str, task: str, seed: int, steps: int, out: Path, reward: Path) -> None:
     """One arm and seed, evaluated every `EVAL_EVERY` steps into its metrics.csv."""
-    from stable_baselines3 import SAC
-
-    run_dir = out / arm / task / f"s{seed}"
+    run_dir = out / algo / arm / task / f"s{seed}"
     if finished(run_dir, steps):
         print(f"{run_dir}: finished")
         return
     env: Any = MetaWorldGym(task, seed)
     if arm == "learned":
         env = LearnedReward(env, reward)
-    model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
-    learn_and_evaluate(model, task, seed, steps, run_dir)
+    learn_and_evaluate(make_model(algo, env, seed), task, seed, steps, run_dir)
 
 
 def mean_std(values: list[float], digits: int) -> str:
@@ -97,10 +94,11 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--task", default="door-close-v3")
+    parser.add_argument("--algo", choices=ALGOS, default="sb3-sac")
     parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
     parser.add_argument("--out", type=Path, default=Path("experiments/sb3-learned-reward"))
     parser.add_argument(
-        "--task-runs", type=Path, help="read the task arm from here (bench/learner_peers.py's sb3-sac)"
+        "--task-runs", type=Path, help="read the task arm from here (bench/learner_peers.py's runs)"
     )
     args = parser.parse_args()
     arms = [arm for arm in args.arms if not (arm == "task" and args.task_runs)]
@@ -108,8 +106,9 @@ def main() -> None:
     for seed in args.seeds:
         reward = fitted_reward(args.labels, args.task, seed, args.out)
         for arm in arms:
-            run(arm, args.task, seed, args.steps, args.out, reward)
-    print(summary(args.out, args.task, args.seeds, args.task_runs or args.out / "task"))
+            run(args.algo, arm, args.task, seed, args.steps, args.out, reward)
+    runs = args.out / args.algo
+    print(summary(runs, args.task, args.seeds, args.task_runs or runs / "task"))
 
 
 if __name__ == "__main__":
