@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -94,6 +95,57 @@ START_ON_ENTER_JS = f"""
 the app's own). It finds the field by its label, which `LINK_LABELS_JS` ties to it."""
 
 
+CALL_BACK_LABEL = "Call me back when pairs come"
+
+CALL_BACK_AFTER_S = 20.0
+"""A pair that comes after the tab waited at least this long calls its person back (when asked): a
+pair that follows the one just answered does not."""
+
+CALL_BACK_ON_JS = """
+(() => {
+  const state = window.runeCallBack ?? (window.runeCallBack = { on: false, audio: null });
+  state.on = true;
+  // Sent at once after the click, so the browser still counts it as the person's gesture.
+  if ("Notification" in window && Notification.permission === "default") Notification.requestPermission();
+  const Audio = window.AudioContext ?? window.webkitAudioContext;
+  if (Audio && !state.audio) state.audio = new Audio();
+  state.audio?.resume();
+})();
+"""
+"""The person asked to be called back: ask the browser for notifications, and ready the chime
+(browsers start sound only from a person's gesture)."""
+
+CALL_BACK_OFF_JS = "(() => { if (window.runeCallBack) window.runeCallBack.on = false; })();"
+
+CALL_BACK_JS = """
+((title, body) => {
+  const state = window.runeCallBack;
+  if (!state?.on) return;
+  if (document.hidden && "Notification" in window && Notification.permission === "granted") {
+    const notice = new Notification(title, { body, tag: "rune-pairs" });
+    notice.onclick = () => { window.focus(); notice.close(); };
+  }
+  const audio = state.audio;
+  if (audio && audio.state === "running") {
+    const tone = audio.createOscillator(), gain = audio.createGain();
+    tone.frequency.value = 880;
+    gain.gain.setValueAtTime(0.15, audio.currentTime);
+    gain.gain.exponentialRampToValueAtTime(0.001, audio.currentTime + 0.4);
+    tone.connect(gain).connect(audio.destination);
+    tone.start();
+    tone.stop(audio.currentTime + 0.4);
+  }
+})"""
+"""Called with a notification's title and text: a notification if the tab is out of sight, and a
+short chime, if the person asked for them (`CALL_BACK_ON_JS`)."""
+
+
+def page_title(task: str, waiting: int) -> str:
+    """The tab's title: the task, after the count of pairs waiting for a label, if any."""
+    title = f"rune · {task}"
+    return f"({waiting}) {title}" if waiting else title
+
+
 def link_labels_to_inputs(client: viser.ClientHandle) -> None:
     """Run `LINK_LABELS_JS` and `START_ON_ENTER_JS` in the tab."""
     run_page_script(client, LINK_LABELS_JS)
@@ -122,6 +174,10 @@ class LabellingView:
         self._robot: EvalClip | None = None
         """The latest evaluation episode, for the end of the labelling."""
         self._robot_shown: int | None = None
+        self._title_shown: str | None = None
+        """The tab's title as last sent."""
+        self._waiting_since: float | None = None
+        """When the tab last began to wait with no pair to show; None while it shows one."""
         self._ended = False
         """The labelling area shows what the labels did instead of a pair and the choices."""
         self._lock = threading.Lock()  # a session call and its drawing, one at a time
@@ -164,6 +220,12 @@ class LabellingView:
         self._continue = gui.add_button(CONTINUE_LABEL, visible=False, color="green")
         self._continue.on_click(lambda _: self._call(self.session.resume))
         self._note = gui.add_markdown("")
+        self._call_back = gui.add_checkbox(
+            CALL_BACK_LABEL, False, visible=False,
+            hint="A notification while this tab is out of sight, and a chime, when pairs come after a wait",
+        )  # fmt: skip
+        self._call_back.on_update(lambda _: self._on_call_back())
+        self._set_title(0)
         if not self._run.human:
             self._show_scripted()
 
@@ -176,7 +238,7 @@ class LabellingView:
 
     def _show_labelling_widgets(self) -> None:
         self._name.visible = self._start.visible = False
-        for button in (*self._choices, self._playback, self._undo):
+        for button in (*self._choices, self._playback, self._undo, self._call_back):
             button.visible = True
         gui = self.client.gui
         for choice, label, key in CHOICES:
@@ -214,6 +276,9 @@ class LabellingView:
         if update is not None and update.started and self.session.annotator is not None:
             self.client.local_storage.set_item(NAME_KEY, self.session.annotator)
 
+    def _on_call_back(self) -> None:
+        run_page_script(self.client, CALL_BACK_ON_JS if self._call_back.value else CALL_BACK_OFF_JS)
+
     def _on_playback(self, value: str) -> None:
         with self._lock:
             self.speed = SPEEDS.get(value, self.speed)
@@ -236,6 +301,9 @@ class LabellingView:
                     self._show_scripted()
             self._draw(update)
             self._status.content = self._status_text(snapshot)
+            same_run = snapshot.exists and snapshot.run_id == self._run.run_id
+            asked = self.session.annotator is not None and not self.session.ended and same_run
+            self._set_title(snapshot.session_waiting if asked else 0)
 
     def clip_ready(self, query_id: int) -> None:
         """The clip worker finished a clip: show it if this tab waits for it, or for any pair."""
@@ -263,6 +331,7 @@ class LabellingView:
             self._draw_outcome(screen.notice or "")
             return
         query_id = None if screen.query is None else screen.query.id
+        self._follow_wait(screen)
         if screen.clip is not None and screen.query is not None:
             self._nonce += 1
             alt = pair_description(screen.query, instruction(self._run.config.task))
@@ -275,6 +344,29 @@ class LabellingView:
             button.disabled = not screen.answerable
         self._continue.visible = screen.away
 
+    def _follow_wait(self, screen: Screen) -> None:
+        """Note when the tab begins to wait for pairs, and call its person back if a pair comes
+        after a long wait."""
+        if screen.query is None:
+            if self._waiting_since is None and self.session.annotator is not None:
+                self._waiting_since = time.monotonic()
+            return
+        waited = None if self._waiting_since is None else time.monotonic() - self._waiting_since
+        self._waiting_since = None
+        if waited is not None and waited >= CALL_BACK_AFTER_S and self._call_back.value:
+            waiting = max(1, self._snapshot.session_waiting)
+            pairs = "1 pair is" if waiting == 1 else f"{waiting} pairs are"
+            text = f"{pairs} waiting for your label: {instruction(self._run.config.task)}"
+            args = ", ".join(json.dumps(v) for v in ("rune: pairs to label", text))
+            run_page_script(self.client, f"{CALL_BACK_JS}({args});")
+
+    def _set_title(self, waiting: int) -> None:
+        """Send the tab's title (`page_title`) if it changed."""
+        title = page_title(self._run.config.task, waiting)
+        if title != self._title_shown:
+            self._title_shown = title
+            run_page_script(self.client, f"document.title = {json.dumps(title)};")
+
     def _show_ended(self, ended: bool) -> None:
         """Swap the pair and its choices for what the labels did, or back (a new run)."""
         self._ended = ended
@@ -283,7 +375,7 @@ class LabellingView:
         self._robot_title.visible = self._robot_clip.visible = ended and self._robot_shown is not None
         self._curve.visible = ended and self._curve_points > 0
         started = self.session.annotator is not None
-        for button in (*self._choices, self._playback, self._undo):
+        for button in (*self._choices, self._playback, self._undo, self._call_back):
             button.visible = started and not ended
         self._continue.visible = False
 

@@ -109,7 +109,9 @@ def next_pairs_text(
     remaining = max(0, due - env_step)
     if remaining == 0:
         return "The next pairs are being chosen now."
-    text = f"The next pairs come after about {remaining:,} more environment steps"
+    count = min(schedule.session_size, schedule.budget - labels_used)
+    pairs = "pair comes" if count == 1 else f"{count} pairs come"
+    text = f"The next {pairs} after about {remaining:,} more environment steps"
     if steps_per_second:
         text += f" (about {_duration(remaining / steps_per_second)})"
     return text + "."

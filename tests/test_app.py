@@ -165,8 +165,9 @@ def test_next_pairs_text_counts_steps_to_the_next_session() -> None:
     schedule = Schedule(first_session=10_000, interval=10_000, steps=100_000, budget=500, session_size=50)
     assert schedule.next_session_step(None) == 10_000 and schedule.next_session_step(2) == 40_000
     text = next_pairs_text(schedule, env_step=33_000, last_session=2, labels_used=150, steps_per_second=50.0)
-    assert text == "The next pairs come after about 7,000 more environment steps (about 2 min)."
+    assert text == "The next 50 pairs come after about 7,000 more environment steps (about 2 min)."
     assert "7,000" in next_pairs_text(schedule, 33_000, 2, 150, None)
+    assert next_pairs_text(schedule, 33_000, 2, 499, None).startswith("The next pair comes after")
     assert "spent" in next_pairs_text(schedule, 33_000, 2, 500, 50.0)
     assert "no more pairs" in next_pairs_text(schedule, 95_000, 8, 450, 50.0)
     assert "being chosen now" in next_pairs_text(schedule, 40_000, 2, 150, 50.0)

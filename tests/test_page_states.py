@@ -12,6 +12,7 @@ whole: a test picked alone finds the run in the state the module starts in.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from typing import Any
 
@@ -21,6 +22,7 @@ from test_app import FakeLauncher, make_run, rollout_segments, wait_until
 from test_browser import browser, serious_violations, shown_query
 
 from app.config import ServeConfig
+from app.labelling import CALL_BACK_LABEL, page_title
 from app.server import App
 from app.session import PAUSED, TRAINER_STOPPED
 from rune import metrics
@@ -217,6 +219,44 @@ def test_the_pace_holding_the_next_pair_back_says_when_it_comes(
     screenshots.take(journey.page, "paced-waiting")
 
 
+RECORD_NOTIFICATIONS = """(() => {
+  window.notified = [];
+  window.Notification = class {
+    static permission = "granted";
+    static requestPermission() { return Promise.resolve("granted"); }
+    constructor(title, options) { window.notified.push([title, options.body]); }
+    close() {}
+  };
+  Object.defineProperty(document, "hidden", { value: true, configurable: true });
+})()"""
+"""A browser that has granted notifications (each one recorded in `window.notified`), with the tab
+out of sight."""
+
+
+def test_a_pair_after_a_wait_calls_the_person_back_and_the_title_counts_it(
+    journey: Journey, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    page, task = journey.page, journey.app.active.config.task
+    page.wait_for_function(f"document.title === {json.dumps(page_title(task, 0))}", timeout=10_000)
+    page.evaluate(RECORD_NOTIFICATIONS)
+    monkeypatch.setattr("app.labelling.CALL_BACK_AFTER_S", 0.0)  # the tab has waited since the last test
+    page.get_by_label(CALL_BACK_LABEL).check()
+    page.wait_for_function("window.runeCallBack?.on === true", timeout=10_000)
+    journey.ask(1, session=1)
+    query = shown_query(page)
+    page.wait_for_function("window.notified.length === 1", timeout=10_000)
+    title, body = page.evaluate("window.notified[0]")
+    assert title == "rune: pairs to label" and body.startswith("1 pair is waiting for your label: ")
+    page.wait_for_function(f"document.title === {json.dumps(page_title(task, 1))}", timeout=10_000)
+    page.wait_for_timeout(300)
+    page.get_by_role("button", name="Left is better", exact=True).click()  # the checkbox holds the focus
+    journey.says("Saved: left is better")
+    page.wait_for_function(f"document.title === {json.dumps(page_title(task, 0))}", timeout=10_000)
+    page.evaluate("delete document.hidden")
+    assert journey.labels()[query] == ("left", "Kim")
+    assert page.evaluate("window.notified.length") == 1  # the pair after an answer calls nobody
+
+
 def test_the_operators_pause_is_said_in_the_labelling_area(
     journey: Journey, screenshots: Screenshots
 ) -> None:
@@ -254,8 +294,9 @@ def test_the_spent_budget_shows_what_the_labels_did(journey: Journey, screenshot
     for step, success in [(2000, 0.0), (30_000, 0.5), (60_000, 1.0)]:
         store.add_metrics(RUN, step, {metrics.EVAL_SUCCESS: success, metrics.EVAL_RETURN: 100 * success})
     store.add_event(RUN, EVAL_CLIP_EVENT, "1 60000 solved")  # a rollout segment, as the episode
-    journey.ask(BUDGET - QUEUE_MAX + 1, session=1)  # the whole budget is open by step 50,000, and one more
-    for key in ("1", "3"):
+    needed = BUDGET - len(journey.labels())
+    journey.ask(needed + 1, session=2)  # the whole budget is open by step 50,000, and one more
+    for key in ("1", "3")[:needed]:
         query = shown_query(page)
         page.wait_for_timeout(300)
         page.keyboard.press(key)
