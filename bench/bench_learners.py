@@ -1,16 +1,17 @@
 """Cost per step of the learner study's arms, side by side in one run with the machine's ceiling.
 
     .venv/bin/python bench/bench_learners.py [--updates 60] [--loop-steps 3000] [--threads 1] \
-      [--arms paper crossq ...] [--peers sb3-sac sb3-crossq]
+      [--arms paper crossq ...] [--peers sb3-sac sb3-crossq sb3-crossq-256]
 
 Rows per arm (experiments/learners/README.md): one gradient step's milliseconds (all of an
 environment step's updates: two for `cpu-utd2`) on a fixed batch, and the milliseconds per step of
 the real training loop (`run_training`, `--method task-reward` on door-close-v3, after its random
 seed steps, evaluations left out), each beside the paper SAC's measured in the same process, with
 the large-matmul GFLOP/s of the machine at the top. The loop rows are what the study's wall seconds
-are computed from. The peers' rows (`bench/learner_peers.py`'s models at their libraries'
-defaults) are the milliseconds per step of their own `learn` on the same environment after their
-first 1000 steps; they have no update column.
+are computed from. The peers' rows (`bench/learner_peers.py`'s models: at their libraries'
+defaults, and sb3-contrib's CrossQ at our `crossq` arm's sizes) are the milliseconds per step of
+their own `learn` on the same environment after their first 1000 steps; they have no update
+column.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pathlib import Path
 
 import torch
 from bench_sac import matmul_gflops
+from learner_peers import ALGOS
 
 from rune.config import TrainConfig
 from rune.presets import apply_preset
@@ -103,7 +105,7 @@ def main() -> None:
     parser.add_argument("--loop-steps", type=int, default=3000)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--arms", nargs="*", default=list(ARMS))
-    parser.add_argument("--peers", nargs="*", default=[], choices=("sb3-sac", "sb3-crossq"))
+    parser.add_argument("--peers", nargs="*", default=[], choices=ALGOS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     retain_freed_memory()
