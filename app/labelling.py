@@ -347,6 +347,9 @@ class LabellingView:
     def _follow_wait(self, screen: Screen) -> None:
         """Note when the tab begins to wait for pairs, and call its person back if a pair comes
         after a long wait."""
+        if screen.away:  # the person comes back by pressing Continue: no call needed
+            self._waiting_since = None
+            return
         if screen.query is None:
             if self._waiting_since is None and self.session.annotator is not None:
                 self._waiting_since = time.monotonic()
