@@ -254,7 +254,7 @@ def test_a_pair_after_a_wait_calls_the_person_back_and_the_title_counts_it(
     page.wait_for_function(f"document.title === {json.dumps(page_title(task, 0))}", timeout=10_000)
     page.evaluate("delete document.hidden")
     assert journey.labels()[query] == ("left", "Kim")
-    assert page.evaluate("window.notified.length") == 1  # the pair after an answer calls nobody
+    assert page.evaluate("window.notified.length") == 1  # answering it called nobody
 
 
 def test_the_operators_pause_is_said_in_the_labelling_area(
