@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from rune.envs import default_gl_backend
 from rune.tasks import MujocoState, Step, StoredPhysics, TaskView, UnknownTaskError, scale_action
 from rune.types import TaskState
 
@@ -35,11 +36,20 @@ B_PREF_TASKS = ("walker-walk", "cheetah-run", "quadruped-walk")
 """The suite's tasks in B-Pref's benchmark, listed first."""
 
 
+def _suite() -> Any:
+    """dm_control's suite; dm_control picks its GL backend when first imported (GLFW, which warns
+    without a display), so the project's default (EGL) is set first."""
+    default_gl_backend()
+    from dm_control import suite
+
+    return suite
+
+
 def task_names() -> list[str]:
     """Every suite task as `domain-task`, B-Pref's first, then the rest in order; empty without
     dm_control."""
     try:
-        from dm_control import suite
+        suite = _suite()
     except ImportError:
         return []
     names = sorted(f"{d}-{t}" for d, t in suite.ALL_TASKS if f"{d}-{t}" not in REPLAY_UNSUPPORTED)
@@ -51,7 +61,7 @@ def check_dmc_name(name: str) -> tuple[str, str]:
     import difflib
 
     try:
-        from dm_control import suite  # noqa: F401
+        _suite()
     except ImportError:
         raise UnknownTaskError(
             f"dmc:{name} needs dm_control: pip install 'rune-hitl[dmc]' (dm_control 1.0.28 for MuJoCo 3.3.0)"
@@ -78,8 +88,7 @@ class DmcEnv(StoredPhysics):
     """
 
     def __init__(self, name: str, seed: int, max_episode_steps: int | None, view: TaskView) -> None:
-        from dm_control import suite
-
+        suite = _suite()
         domain, task = check_dmc_name(name)
         _numpy_in1d_for(domain)
         self.task, self.view = f"dmc:{name}", view

@@ -5,6 +5,7 @@ replayed, rendered and trained on for real at tiny scale."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -269,3 +270,15 @@ def test_the_new_run_form_offers_every_family_and_takes_their_tasks() -> None:
     assert config.task == "gym:Hopper-v5" and config.resolved_run_dir().name == "gym-Hopper-v5-rune-s0"
     with pytest.raises(FormError, match="Did you mean gym:Hopper-v5"):
         new_run_config(TrainConfig(), "gym:Hoper-v5", "rune", 100, 0.05, 1e-5)
+
+
+@needs_dmc
+def test_a_dmc_task_opened_without_a_gl_backend_set_uses_egl_quietly() -> None:
+    environ = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    code = "import os; from rune.families import open_task; open_task('dmc:walker-walk', 0)\n"
+    code += "print(os.environ['MUJOCO_GL'])"
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=environ, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "egl" and "GLFW" not in result.stderr  # no display to warn about

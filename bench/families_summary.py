@@ -1,0 +1,85 @@
+"""The task-family learning rows' summary (experiments/families/README.md): its declared statistic.
+
+    .venv/bin/python bench/families_summary.py --out experiments/families [--steps 30000]
+
+OUT is a `rune experiment` grid with a `rune` and a `task-reward` cell per task and seed
+(`OUT/TASK/METHOD-fF-sS/metrics.csv`). A run counts once it has evaluated at `--steps`, and only
+its evaluations up to `--steps` are read. Per run: the final return (mean of the last 3
+evaluations). Per task and method: mean ± std over seeds and the per-seed values; then B-Pref's
+normalised return, PEBBLE + RUNE's final return over the task-reward SAC's of the same seed, and
+the ratio of the two means. Writes OUT/families.md and prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+from pathlib import Path
+
+from rune import metrics
+from rune.experiment import FinalResult, mean_std, read_metrics
+
+RUN_NAME = re.compile(r"(?P<method>[a-z-]+)-f(?P<feedback>\d+)-s(?P<seed>\d+)")
+"""A grid cell's folder: METHOD-fFEEDBACK-sSEED."""
+
+
+def final_returns(task_dir: Path, steps: int) -> dict[str, dict[int, float]]:
+    """{method: {seed: final return}} of the runs in `task_dir` that evaluated at `steps`."""
+    out: dict[str, dict[int, float]] = {}
+    for run in sorted(task_dir.iterdir()):
+        match = RUN_NAME.fullmatch(run.name)
+        if match is None or not (run / "metrics.csv").exists():
+            continue
+        cut = {
+            name: {s: v for s, v in series.items() if s <= steps}
+            for name, series in read_metrics(run / "metrics.csv").items()
+        }
+        if steps not in cut.get(metrics.EVAL_RETURN, {}):
+            continue
+        result = FinalResult.of(cut)
+        if result is not None:
+            out.setdefault(match["method"], {})[int(match["seed"])] = result.ret
+    return out
+
+
+def summary(out: Path, steps: int) -> str:
+    """The markdown summary of every task folder under `out`."""
+    lines = [
+        f"Final return (mean of the last 3 evaluations, 10 episodes each), runs cut at {steps} steps.",
+        "",
+        "| task | method | final return | per seed | normalised (per seed) | normalised (of means) |",
+        "| --- | --- | ---: | --- | --- | ---: |",
+    ]
+    for task_dir in sorted(p for p in out.iterdir() if p.is_dir() and ":" in p.name):
+        runs = final_returns(task_dir, steps)
+        truth = runs.get("task-reward", {})
+        for method, by_seed in sorted(runs.items(), key=lambda kv: kv[0] != "rune"):
+            seeds = sorted(by_seed)
+            mean, std = mean_std([by_seed[s] for s in seeds])
+            per_seed = ", ".join(f"{by_seed[s]:.0f}" for s in seeds)
+            ratios = [by_seed[s] / truth[s] for s in seeds if s in truth and truth[s] > 0]
+            normalised = ", ".join(f"{r:.2f}" for r in ratios) if method != "task-reward" else "-"
+            truth_mean = mean_std(list(truth.values()))[0] if truth else math.nan
+            of_means = f"{mean / truth_mean:.2f}" if method != "task-reward" and truth_mean > 0 else "-"
+            lines.append(
+                f"| {task_dir.name} | {method} ({len(seeds)} seeds) | {mean:.0f} ± {std:.0f} | "
+                f"{per_seed} | {normalised} | {of_means} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True, help="the grid's folder")
+    parser.add_argument("--steps", type=int, default=30_000, help="the stage's length in env steps")
+    args = parser.parse_args()
+    if not args.out.is_dir():
+        raise SystemExit(f"families_summary: no folder {args.out}: run the grid first (see its README)")
+    text = summary(args.out, args.steps)
+    (args.out / "families.md").write_text(text)
+    print(text, end="")
+
+
+if __name__ == "__main__":
+    main()
