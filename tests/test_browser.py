@@ -510,3 +510,25 @@ def test_a_dead_trainer_is_reported_and_resumed_from_the_page(
     wait_until(lambda: len(launcher.configs) == 2, timeout=30)
     assert launcher.configs[-1].resume
     ada.get_by_role("button", name="Resume training", exact=True).wait_for(state="hidden", timeout=30_000)
+
+
+def test_the_new_run_form_picks_a_family_and_starts_a_run_of_its_task(
+    ada: Any, served: tuple[App, FakeLauncher]
+) -> None:
+    app, launcher = served
+    ada.get_by_role("tab", name="Run").click()
+    if ada.get_by_role("button", name="Start new run", exact=True).is_hidden():
+        ada.get_by_text("New run", exact=True).click()
+    field = "xpath=//label[text()='{}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
+    ada.locator(field.format("Task family")).first.click()
+    ada.get_by_role("option", name="Gymnasium MuJoCo", exact=True).click()
+    task = field.format("Task")
+    wait_until(lambda: ada.locator(task).input_value().startswith("gym:"), timeout=10)
+    assert ada.get_by_text("For example gym:", exact=False).first.is_visible()  # the family's names
+    ada.locator(task).fill("gym:Hopper-v5")
+    ada.locator(task).blur()
+    ada.wait_for_timeout(500)  # the typed value reaches the server before the click does
+    started = len(launcher.configs)
+    ada.get_by_role("button", name="Start new run", exact=True).click()
+    wait_until(lambda: len(launcher.configs) == started + 1, timeout=30)
+    assert launcher.configs[-1].task == "gym:Hopper-v5" and app.active.config.task == "gym:Hopper-v5"
