@@ -28,11 +28,17 @@ from typing import Any
 
 import numpy as np
 import torch
-from learner_peers import ALGOS, MetaWorldGym, finished, learn_and_evaluate, make_model
+from learner_peers import ALGOS, TaskGym, finished, learn_and_evaluate, make_model
 
 from rune.experiment import FinalResult, read_metrics
+from rune.families import open_task
 from rune.offline import FitRewardConfig, fit_reward_main, read_reward
 from rune.wrappers import LearnedReward
+
+EVAL_EVERY = 2500
+"""Env steps between evaluations (the learner study's)."""
+EPISODE_STEPS = 500
+"""MetaWorld's episode length in the paper's protocol."""
 
 ARMS = ("learned", "task")
 """`learned`: SB3 on the fitted reward; `task`: SB3 on the environment's own reward."""
@@ -53,14 +59,16 @@ def fitted_reward(labels: Path, task: str, seed: int, out: Path) -> Path:
 
 def run(algo: str, arm: str, task: str, seed: int, steps: int, out: Path, reward: Path) -> None:
     """One arm and seed, evaluated every `EVAL_EVERY` steps into its metrics.csv."""
+
     run_dir = out / algo / arm / task / f"s{seed}"
     if finished(run_dir, steps):
         print(f"{run_dir}: finished")
         return
-    env: Any = MetaWorldGym(task, seed)
+    env: Any = TaskGym(task, seed, EPISODE_STEPS)
     if arm == "learned":
         env = LearnedReward(env, reward)
-    learn_and_evaluate(make_model(algo, env, seed), task, seed, steps, run_dir)
+    eval_env = open_task(task, seed + 10_000, EPISODE_STEPS)
+    learn_and_evaluate(make_model(algo, env, seed), eval_env, steps, EVAL_EVERY, run_dir)
 
 
 def mean_std(values: list[float], digits: int) -> str:
