@@ -6,8 +6,9 @@ OUT is a `rune experiment` grid with a `rune` and a `task-reward` cell per task 
 (`OUT/TASK/METHOD-fF-sS/metrics.csv`). A run counts once it has evaluated at `--steps`, and only
 its evaluations up to `--steps` are read. Per run: the final return (mean of the last 3
 evaluations). Per task and method: mean ± std over seeds and the per-seed values; then B-Pref's
-normalised return, PEBBLE + RUNE's final return over the task-reward SAC's of the same seed, and
-the ratio of the two means. Writes OUT/families.md and prints it.
+normalised return, each method's final return over the task-reward SAC's of the same seed, and
+the ratio of the two means. Peer runs under OUT/peers (`bench/learner_peers.py --out OUT/peers`)
+get rows of their own. Writes OUT/families.md and prints it.
 """
 
 from __future__ import annotations
@@ -20,12 +21,16 @@ from pathlib import Path
 from rune import metrics
 from rune.experiment import FinalResult, mean_std, read_metrics
 
-RUN_NAME = re.compile(r"(?P<method>[a-z-]+)-f(?P<feedback>\d+)-s(?P<seed>\d+)")
-"""A grid cell's folder: METHOD-fFEEDBACK-sSEED."""
+RUN_NAME = re.compile(r"(?:(?P<method>[a-z-]+)-f(?P<feedback>\d+)-)?s(?P<seed>\d+)")
+"""A grid cell's folder, METHOD-fFEEDBACK-sSEED, or a peer's (`bench/learner_peers.py`), sSEED."""
+
+PEERS = "peers"
+"""OUT's folder of peer runs, `bench/learner_peers.py --out OUT/peers`: PEERS/ALGO/TASK/sSEED."""
 
 
-def final_returns(task_dir: Path, steps: int) -> dict[str, dict[int, float]]:
-    """{method: {seed: final return}} of the runs in `task_dir` that evaluated at `steps`."""
+def final_returns(task_dir: Path, steps: int, method: str | None = None) -> dict[str, dict[int, float]]:
+    """{method: {seed: final return}} of the runs in `task_dir` that evaluated at `steps` (a peer's
+    folder names no method: `method` names it)."""
     out: dict[str, dict[int, float]] = {}
     for run in sorted(task_dir.iterdir()):
         match = RUN_NAME.fullmatch(run.name)
@@ -39,7 +44,7 @@ def final_returns(task_dir: Path, steps: int) -> dict[str, dict[int, float]]:
             continue
         result = FinalResult.of(cut)
         if result is not None:
-            out.setdefault(match["method"], {})[int(match["seed"])] = result.ret
+            out.setdefault(match["method"] or str(method), {})[int(match["seed"])] = result.ret
     return out
 
 
@@ -53,8 +58,11 @@ def summary(out: Path, steps: int) -> str:
     ]
     for task_dir in sorted(p for p in out.iterdir() if p.is_dir() and ":" in p.name):
         runs = final_returns(task_dir, steps)
+        for peer in sorted((out / PEERS).glob(f"*/{task_dir.name}")):
+            runs |= final_returns(peer, steps, f"{peer.parent.name} (peer)")
         truth = runs.get("task-reward", {})
-        for method, by_seed in sorted(runs.items(), key=lambda kv: kv[0] != "rune"):
+        order = {"rune": 0, "task-reward": 1}
+        for method, by_seed in sorted(runs.items(), key=lambda kv: order.get(kv[0], 2)):
             seeds = sorted(by_seed)
             mean, std = mean_std([by_seed[s] for s in seeds])
             per_seed = ", ".join(f"{by_seed[s]:.0f}" for s in seeds)
