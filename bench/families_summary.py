@@ -67,7 +67,7 @@ def summary(out: Path, steps: int) -> str:
             mean, std = mean_std([by_seed[s] for s in seeds])
             per_seed = ", ".join(f"{by_seed[s]:.0f}" for s in seeds)
             ratios = [by_seed[s] / truth[s] for s in seeds if s in truth and truth[s] > 0]
-            normalised = ", ".join(f"{r:.2f}" for r in ratios) if method != "task-reward" else "-"
+            normalised = (", ".join(f"{r:.2f}" for r in ratios) or "-") if method != "task-reward" else "-"
             truth_mean = mean_std(list(truth.values()))[0] if truth else math.nan
             of_means = f"{mean / truth_mean:.2f}" if method != "task-reward" and truth_mean > 0 else "-"
             lines.append(
