@@ -56,7 +56,7 @@ def summary(out: Path, steps: int) -> str:
         "| task | method | final return | per seed | normalised (per seed) | normalised (of means) |",
         "| --- | --- | ---: | --- | --- | ---: |",
     ]
-    for task_dir in sorted(p for p in out.iterdir() if p.is_dir() and ":" in p.name):
+    for task_dir in sorted(p for p in out.iterdir() if p.is_dir() and p.name not in (PEERS, "curves")):
         runs = final_returns(task_dir, steps)
         for peer in sorted((out / PEERS).glob(f"*/{task_dir.name}")):
             runs |= final_returns(peer, steps, f"{peer.parent.name} (peer)")

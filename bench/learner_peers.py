@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from rune import metrics
+from rune.config import task_folder
 from rune.families import open_task
 from rune.tasks import Task
 
@@ -115,7 +116,7 @@ def learn_and_evaluate(model: Any, eval_env: Task, steps: int, eval_every: int, 
 
 
 def run(args: argparse.Namespace, seed: int) -> None:
-    run_dir = args.out / args.algo / args.task / f"s{seed}"
+    run_dir = args.out / args.algo / task_folder(args.task) / f"s{seed}"
     if finished(run_dir, args.steps):
         print(f"{run_dir}: finished")
         return

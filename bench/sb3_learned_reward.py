@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from learner_peers import ALGOS, TaskGym, finished, learn_and_evaluate, make_model
 
+from rune.config import task_folder
 from rune.experiment import FinalResult, read_metrics
 from rune.families import open_task
 from rune.offline import FitRewardConfig, fit_reward_main, read_reward
@@ -59,8 +60,7 @@ def fitted_reward(labels: Path, task: str, seed: int, out: Path) -> Path:
 
 def run(algo: str, arm: str, task: str, seed: int, steps: int, out: Path, reward: Path) -> None:
     """One arm and seed, evaluated every `EVAL_EVERY` steps into its metrics.csv."""
-
-    run_dir = out / algo / arm / task / f"s{seed}"
+    run_dir = out / algo / arm / task_folder(task) / f"s{seed}"
     if finished(run_dir, steps):
         print(f"{run_dir}: finished")
         return
@@ -85,7 +85,7 @@ def summary(out: Path, task: str, seeds: list[int], task_runs: Path) -> str:
         "| --- | ---: | ---: | ---: | --- |",
     ]
     for arm in ARMS:
-        folder = task_runs / task if arm == "task" else out / arm / task
+        folder = task_runs / task_folder(task) if arm == "task" else out / arm / task_folder(task)
         paths = [folder / f"s{seed}" / "metrics.csv" for seed in seeds]
         done = [r for p in paths if p.exists() and (r := FinalResult.of(read_metrics(p))) is not None]
         success = [r.success for r in done]

@@ -268,8 +268,13 @@ class TrainConfig:
 
     def resolved_run_dir(self) -> Path:
         """The run directory, defaulted from task, method and seed."""
-        task = self.task.replace(":", "-").replace("/", "-")  # `gym:Hopper-v5`: no separators in a name
-        return self.run_dir or Path("runs") / f"{task}-{self.method}-s{self.seed}"
+        return self.run_dir or Path("runs") / f"{task_folder(self.task)}-{self.method}-s{self.seed}"
+
+
+def task_folder(task: str) -> str:
+    """`task` as a folder name: `gym:Hopper-v5` is `gym-Hopper-v5` (a colon is no part of a file
+    name on Windows, and a slash would make a folder of its own)."""
+    return task.replace(":", "-").replace("/", "-")
 
 
 def one_line(error: BaseException) -> str:

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from rune import metrics
-from rune.config import PPO_METHODS, ConfigError, Method, TrainConfig, one_line, validate
+from rune.config import PPO_METHODS, ConfigError, Method, TrainConfig, one_line, task_folder, validate
 from rune.presets import apply_preset
 from rune.rundir import METRICS_CSV, RunDir, RunState
 from rune.store import StoreError
@@ -156,8 +156,8 @@ class Cell:
         return self.method if self.algo == "sac" else f"{self.algo}-{self.method}"
 
     def run_dir(self, out: Path) -> Path:
-        """OUT/TASK/METHOD-fFEEDBACK-sSEED."""
-        return out / self.task / f"{self.method_key}-f{self.feedback}-s{self.seed}"
+        """OUT/TASK/METHOD-fFEEDBACK-sSEED, TASK as a folder name (`rune.config.task_folder`)."""
+        return out / task_folder(self.task) / f"{self.method_key}-f{self.feedback}-s{self.seed}"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -107,6 +107,11 @@ def test_grid_cells_name_their_run_directories() -> None:
     assert len(cells) == 6
     assert Cell("reach-v3", "ppo", "rune", 15, 1).run_dir(Path("out")) == Path("out/reach-v3/ppo-rune-f15-s1")
     assert {c.label for c in cells} == {"PEBBLE + RUNE", "PEBBLE + ICM", "PrefPPO + RUNE"}
+    # A family's prefix is no folder separator, and a colon is no part of a file name on Windows.
+    own = Cell("module:examples.two_link_arm:TwoLinkArm", "sac", "rune", 15, 0).run_dir(Path("out"))
+    assert own == Path("out/module-examples.two_link_arm-TwoLinkArm/rune-f15-s0")
+    hopper = Cell("gym:Hopper-v5", "sac", "task-reward", 15, 0).run_dir(Path("out"))
+    assert hopper == Path("out/gym-Hopper-v5/task-reward-f15-s0")
 
 
 def test_variants_add_their_techniques_to_every_method() -> None:
