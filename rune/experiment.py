@@ -515,9 +515,16 @@ def plot_curves(results: Sequence[CellResult], out: Path) -> list[Path]:
         panels.setdefault((task, feedback), {})[label] = group
     paths = []
     for (task, feedback), methods in panels.items():
-        fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+        logged = {name for group in methods.values() for r in group for name in r.metrics}
+        # A task without a success flag (gymnasium's, the suite's) gets its return panel alone.
+        shown = [(n, t) for n, t in ((SUCCESS, "success rate"), (RETURN, "true return")) if n in logged]
+        shown = shown or [(SUCCESS, "success rate"), (RETURN, "true return")]
+        fig, grid_axes = plt.subplots(
+            1, len(shown), figsize=(5 * len(shown), 3.8), constrained_layout=True, squeeze=False
+        )
+        axes = grid_axes[0]
         fig.suptitle(f"{task}, {feedback} labels")
-        for ax, name, title in zip(axes, (SUCCESS, RETURN), ("success rate", "true return"), strict=True):
+        for ax, (name, title) in zip(axes, shown, strict=True):
             for label, group in methods.items():
                 steps, mean, std = _curve([r.metrics.get(name, {}) for r in group])
                 if steps:
@@ -527,13 +534,14 @@ def plot_curves(results: Sequence[CellResult], out: Path) -> list[Path]:
                     ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
             ax.set(xlabel="environment steps", ylabel=title)
             ax.grid(alpha=0.3)
-        axes[0].set_ylim(-0.05, 1.05)
-        # No line when no seed of the panel logged yet; no success line for a task without the flag.
+        if shown[0][0] == SUCCESS:
+            axes[0].set_ylim(-0.05, 1.05)
+        # No line when no seed of the panel logged yet.
         for ax in axes:
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(loc="best", fontsize="small")
                 break
-        path = out / f"{task}-f{feedback}.png"
+        path = out / f"{task_folder(task)}-f{feedback}.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)
         paths.append(path)

@@ -15,7 +15,7 @@ import pytest
 
 from rune.buffer import BufferSpec, ReplayBuffer
 from rune.collect import Collector
-from rune.experiment import Cell, CellResult, smallest_budgets, summary_table
+from rune.experiment import Cell, CellResult, plot_curves, smallest_budgets, summary_table
 from rune.families import FAMILIES, check_task, open_task
 from rune.render.frames import FrameRenderer
 from rune.render.views import task_view
@@ -199,6 +199,17 @@ def test_summaries_of_a_task_without_success_show_return() -> None:
     assert result.final is not None and result.final.ret == pytest.approx(20.0)
     assert "| gym:Hopper-v5 | 100 | PEBBLE + RUNE | – | – | 20 ± 0 | 1/1 |" in summary_table([result])
     assert "| gym:Hopper-v5 | PEBBLE + RUNE | no success flag |" in smallest_budgets([result])
+
+
+def test_the_curves_of_a_task_without_success_are_its_return_alone(tmp_path: Path) -> None:
+    returns = {"eval/return": {100: 10.0, 200: 20.0, 300: 30.0}}
+    hopper = CellResult(Cell("gym:Hopper-v5", "sac", "rune", 100, 0), True, returns)
+    success = {**returns, "eval/success_rate": {100: 1.0}}
+    door = CellResult(Cell("door-close-v3", "sac", "rune", 100, 0), True, success)
+    paths = plot_curves([hopper, door], tmp_path)
+    assert [p.name for p in paths] == ["gym-Hopper-v5-f100.png", "door-close-v3-f100.png"]  # no colon
+    widths = [int.from_bytes(p.read_bytes()[16:20], "big") for p in paths]  # the PNG header's width
+    assert widths[0] * 2 == widths[1]  # one panel where MetaWorld's task has two
 
 
 TINY = [
