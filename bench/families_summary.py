@@ -53,7 +53,7 @@ def summary(out: Path, steps: int) -> str:
     lines = [
         f"Final return (mean of the last 3 evaluations, 10 episodes each), runs cut at {steps} steps.",
         "",
-        "| task | method | final return | per seed | normalised (per seed) | normalised (of means) |",
+        "| task (folder) | method | final return | per seed | normalised (per seed) | normalised (of means) |",
         "| --- | --- | ---: | --- | --- | ---: |",
     ]
     for task_dir in sorted(p for p in out.iterdir() if p.is_dir() and p.name not in (PEERS, "curves")):
