@@ -24,6 +24,9 @@ from rune.experiment import FinalResult, mean_std, read_metrics
 RUN_NAME = re.compile(r"(?:(?P<method>[a-z-]+)-f(?P<feedback>\d+)-)?s(?P<seed>\d+)")
 """A grid cell's folder, METHOD-fFEEDBACK-sSEED, or a peer's (`bench/learner_peers.py`), sSEED."""
 
+LABELS = {"rune": "PEBBLE + RUNE", "task-reward": "SAC on the task reward"}
+"""How the table names the grid's methods."""
+
 PEERS = "peers"
 """OUT's folder of peer runs, `bench/learner_peers.py --out OUT/peers`: PEERS/ALGO/TASK/sSEED."""
 
@@ -53,7 +56,7 @@ def summary(out: Path, steps: int) -> str:
     lines = [
         f"Final return (mean of the last 3 evaluations, 10 episodes each), runs cut at {steps} steps.",
         "",
-        "| task (folder) | method | final return | per seed | normalised (per seed) | normalised (of means) |",
+        "| task folder | method | final return | per seed | normalised (per seed) | normalised (of means) |",
         "| --- | --- | ---: | --- | --- | ---: |",
     ]
     for task_dir in sorted(p for p in out.iterdir() if p.is_dir() and p.name not in (PEERS, "curves")):
@@ -70,8 +73,10 @@ def summary(out: Path, steps: int) -> str:
             normalised = (", ".join(f"{r:.2f}" for r in ratios) or "-") if method != "task-reward" else "-"
             truth_mean = mean_std(list(truth.values()))[0] if truth else math.nan
             of_means = f"{mean / truth_mean:.2f}" if method != "task-reward" and truth_mean > 0 else "-"
+            name = LABELS.get(method, method)
+            count = f"{len(seeds)} seed{'s' if len(seeds) > 1 else ''}"
             lines.append(
-                f"| {task_dir.name} | {method} ({len(seeds)} seeds) | {mean:.0f} ± {std:.0f} | "
+                f"| {task_dir.name} | {name} ({count}) | {mean:.0f} ± {std:.0f} | "
                 f"{per_seed} | {normalised} | {of_means} |"
             )
     return "\n".join(lines) + "\n"
