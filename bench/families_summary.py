@@ -25,7 +25,7 @@ RUN_NAME = re.compile(r"(?:(?P<method>[a-z-]+)-f(?P<feedback>\d+)-)?s(?P<seed>\d
 """A grid cell's folder, METHOD-fFEEDBACK-sSEED, or a peer's (`bench/learner_peers.py`), sSEED."""
 
 LABELS = {"rune": "PEBBLE + RUNE", "task-reward": "SAC on the task reward"}
-"""How the table names the grid's methods."""
+"""How the table names the grid's methods, in the table's order (peers after them)."""
 
 PEERS = "peers"
 """OUT's folder of peer runs, `bench/learner_peers.py --out OUT/peers`: PEERS/ALGO/TASK/sSEED."""
@@ -64,14 +64,16 @@ def summary(out: Path, steps: int) -> str:
         for peer in sorted((out / PEERS).glob(f"*/{task_dir.name}")):
             runs |= final_returns(peer, steps, f"{peer.parent.name} (peer)")
         truth = runs.get("task-reward", {})
-        order = {"rune": 0, "task-reward": 1}
-        for method, by_seed in sorted(runs.items(), key=lambda kv: order.get(kv[0], 2)):
+        truth_mean = mean_std(list(truth.values()))[0] if truth else math.nan
+        order = list(LABELS)
+        for method, by_seed in sorted(
+            runs.items(), key=lambda kv: order.index(kv[0]) if kv[0] in LABELS else 2
+        ):
             seeds = sorted(by_seed)
             mean, std = mean_std([by_seed[s] for s in seeds])
             per_seed = ", ".join(f"{by_seed[s]:.0f}" for s in seeds)
             ratios = [by_seed[s] / truth[s] for s in seeds if s in truth and truth[s] > 0]
             normalised = (", ".join(f"{r:.2f}" for r in ratios) or "-") if method != "task-reward" else "-"
-            truth_mean = mean_std(list(truth.values()))[0] if truth else math.nan
             of_means = f"{mean / truth_mean:.2f}" if method != "task-reward" and truth_mean > 0 else "-"
             name = LABELS.get(method, method)
             count = f"{len(seeds)} seed{'s' if len(seeds) > 1 else ''}"
