@@ -156,6 +156,24 @@ class StackedBatchRenorm(nn.Module):
         return torch.addcmul(self.bias, (x - mean) * (var + self.eps).rsqrt(), self.scale)
 
 
+def set_batch_statistics(module: nn.Module, x: torch.Tensor) -> None:
+    """Set every `StackedBatchRenorm` in `module` to the statistics of `x`'s forward pass in
+    training mode (each layer's running mean and variance become its batch's, not a blend with
+    them), then put `module` back in eval mode."""
+    layers = [m for m in module.modules() if isinstance(m, StackedBatchRenorm)]
+    momenta = [layer.momentum for layer in layers]
+    for layer in layers:
+        layer.momentum = 1.0
+    module.train()
+    try:
+        with torch.no_grad():
+            module(x)
+    finally:
+        module.eval()
+        for layer, momentum in zip(layers, momenta, strict=True):
+            layer.momentum = momentum
+
+
 class NormalisedMLP(nn.Module):
     """`n` stacked MLPs like `StackedMLP`'s, with a `norm` layer in each (see `Norm`), float32."""
 

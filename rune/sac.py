@@ -7,10 +7,14 @@ The critics come in kinds (`--sac.critic`, `CRITICS`). `crossq` follows sb3-cont
 (Bhatt et al., ICLR 2024): batch renormalisation before every critic layer with its momentum 0.01,
 eps 1e-3, r/d clipping 3/5 and 100k warm-up calls, no target critics, current and next
 state-actions through the critics as one batch in training mode and the actor's step in eval mode.
-It differs in three ways: the actor stays a plain MLP (sb3-contrib's has batch renormalisation
-too), the temperature's Adam takes the run's `adam_betas` like the others (sb3-contrib's keeps
-torch's), and the sizes are the run's (sb3-contrib's critics are 1024x2, the paper's 2048x2), so
-that a step costs what the paper SAC's does here. `simba` follows SimBa (Lee et al., ICLR 2025)
+It differs where the rest of the learner is the paper SAC's: the actor stays a plain MLP
+(sb3-contrib's has batch renormalisation too) with its log-std squashed into [-5, 2] (clamped to
+[-20, 2] there); the temperature starts at 0.1 and learns at 1e-4 (1.0 and 1e-3 there) with the
+run's `adam_betas` (torch's there); weights start orthogonal; the run's seed steps come first (100
+there); and the sizes are the run's (sb3-contrib's critics are 1024x2, the paper's 2048x2), so
+that a step costs what the paper SAC's does here. After PEBBLE's critic reset the fresh critics'
+running statistics start from the replay's (`reset_critic`), which the reference, with no reset,
+has no counterpart for. `simba` follows SimBa (Lee et al., ICLR 2025)
 for the critics only: residual pre-LayerNorm blocks and a final LayerNorm, on observations
 standardised by running statistics (`obs_norm`); its actor stays the plain one.
 
@@ -31,7 +35,7 @@ import torch
 from torch import nn
 
 from rune.files import atomic_write
-from rune.nets import NormalisedMLP, RunningNorm, StackedMLP, StackedSimba
+from rune.nets import NormalisedMLP, RunningNorm, StackedMLP, StackedSimba, set_batch_statistics
 
 LOG_NORMAL_AND_SQUASH = 0.5 * math.log(2 * math.pi) + 2 * math.log(2.0)
 """The constant part, per action dimension, of minus a squashed Gaussian's log-density."""
@@ -331,13 +335,32 @@ class SAC:
         """Current temperature."""
         return self.log_alpha.exp()
 
-    def reset_critic(self) -> None:
-        """Fresh critics and critic optimiser (PEBBLE does this after pre-training); the actor stays."""
+    @property
+    def resets_from_batch(self) -> bool:
+        """Whether `reset_critic` uses a batch: the critics' batch renormalisation starts from it."""
+        return self.config.critic in WITHOUT_TARGET
+
+    def reset_critic(self, batch: Batch | None = None) -> None:
+        """Fresh critics and critic optimiser (PEBBLE does this after pre-training); the actor stays.
+
+        Batch renormalisation's running statistics go with the critics, and observation statistics
+        stay. Given a `batch` (the replay the critics will learn from), a fresh batch-renormalised
+        critic's running statistics start as that batch's state-actions give them, where they would
+        otherwise start at mean 0 and variance 1 and take some 600 updates (momentum 0.01) to reach
+        the data's: until then the eval-mode critic the actor climbs is another function than the
+        training-mode one being fitted, and the pre-trained actor, which goes on learning, was seen
+        to collapse to a constant action on door-close. At the start of training sb3-contrib's
+        CrossQ has the same transient, with an actor that has learnt nothing to lose; it is kept there.
+        """
         init = torch.Generator().manual_seed(int(torch.randint(2**31, (1,), generator=self.generator)))
-        # Batch renormalisation's running statistics go with the critics: they described the
-        # pre-training reward's state-actions as much as the weights did. Observation statistics stay.
         self.critic, self.critic_target = self._new_critics(init)
         self.critic_opt = self._adam(self.critic.parameters(), self.config.critic_lr)
+        if batch is not None and self.resets_from_batch:
+            obs, next_obs = self.normalise(batch.obs), self.normalise(batch.next_obs)
+            with torch.no_grad():
+                next_act, _ = self.actor.sample(next_obs, self.generator)
+            joint = torch.cat([torch.cat([obs, batch.act], -1), torch.cat([next_obs, next_act], -1)])
+            set_batch_statistics(self.critic, joint)  # as `update_critic`'s joint pass sees them
 
     def normalise(self, obs: torch.Tensor) -> torch.Tensor:
         """Observations as actor and critics see them (standardised with `obs_norm`)."""

@@ -131,7 +131,8 @@ class Trainer(RunLoop[SAC]):
         self.feedback.relabel(self.buffer, version=self.progress.sessions_trained)
         self.progress.relabel_next = None
         if first:
-            self.agent.reset_critic()  # PEBBLE: the pre-trained critic valued the entropy reward
+            # PEBBLE: the pre-trained critic valued the entropy reward
+            self.agent.reset_critic(self.sample_batch() if self.agent.resets_from_batch else None)
             self.set_phase("learning")
             for _ in range(self.config.reset_updates):
                 self.policy_step()

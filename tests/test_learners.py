@@ -162,6 +162,41 @@ def test_pebbles_critic_reset_also_resets_batch_statistics_and_keeps_observation
     assert torch.equal(agent.obs_norm.mean, obs_mean)  # type: ignore[union-attr]
 
 
+def test_a_reset_from_a_batch_starts_the_critics_statistics_at_the_replays() -> None:
+    # The actor climbs the critic in eval mode (running statistics) while the critic is fitted in
+    # training mode (batch statistics). Reset from the replay, the two agree from the first update;
+    # reset to mean 0 and variance 1, as without the batch, they are different functions.
+    agent = _agent(CROSSQ)
+    for i in range(3):
+        agent.update(_batch(i))
+    replay = _batch(10, size=512)
+    with torch.no_grad():  # `update_critic`'s joint batch: current and next state-actions
+        next_act, _ = agent.actor.sample(replay.next_obs, torch.Generator().manual_seed(1))
+    state_actions = torch.cat(
+        [torch.cat([replay.obs, replay.act], -1), torch.cat([replay.next_obs, next_act], -1)]
+    )
+
+    def train_and_eval_values() -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            agent.critic.train()
+            trained = agent.critic(state_actions)
+            agent.critic.eval()
+            return trained, agent.critic(state_actions)
+
+    def relative_gap() -> float:
+        trained, evaluated = train_and_eval_values()
+        return float((evaluated - trained).norm() / trained.norm())
+
+    agent.reset_critic()
+    assert relative_gap() > 0.5  # measured: 0.85
+    agent.reset_critic(replay)
+    assert relative_gap() < 0.1  # measured: 0.03 (the reset sampled its own next actions)
+    assert not agent.critic.training
+    norms = [m for m in agent.critic.modules() if isinstance(m, StackedBatchRenorm)]
+    assert norms and all(layer.momentum == 0.01 for layer in norms)
+    assert not _agent(KINDS["mlp"]).resets_from_batch
+
+
 def test_bad_learner_options_are_refused_naming_the_flag() -> None:
     with pytest.raises(ConfigError, match=r"--sac\.updates-per-step"):
         validate(TrainConfig(sac=SACConfig(updates_per_step=0)))
