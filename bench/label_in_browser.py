@@ -16,7 +16,12 @@ Reported per seed (the figures are declared here, before the runs):
   buttons enabled);
 - the no-pair share: of the time from the first pair to the click that spends the budget, the
   share with no clickable pair on screen (from each click to the next clip playing, measured
-  by polling the page every 0.1 s, so it includes the page's own latency);
+  by polling the page every 0.1 s, so it includes the page's own latency); and the same share
+  while a pair is due, leaving out the time the page says the pace holds the next pair back
+  ("The labels are paced over the run ...");
+- the person's labelling minutes: the time with a pair on screen or being answered (each label's
+  look and click), summed up to the last label; and the labelling span, from the first pair to
+  the last label;
 - labels used; the trainer's env-step rate while the person labels; wall time from the command to
   the end of the run;
 - the final success rate in the results protocol: the mean of the last 3 evaluations of 10
@@ -55,6 +60,8 @@ SHOWN = """(() => {
   return left && !left.disabled ? Number(pair.dataset.queryId) : null;
 })()"""
 """The query whose clip is on screen with the buttons enabled, or null."""
+PACED = "document.body.innerText.includes('The labels are paced over the run')"
+"""Whether the page says the pace holds the next pair back (no pair is due)."""
 BUTTONS = {
     "left": "Left is better", "right": "Right is better", "equal": "Equally good", "skip": "Can't tell",
 }  # fmt: skip
@@ -70,6 +77,12 @@ class SeedResult:
     """Seconds from the URL to the first clickable pair."""
     no_pair_share: float
     """Share of the labelling span with no clickable pair."""
+    no_pair_share_due: float
+    """The same share, of the span less the time the pace held the next pair back."""
+    labelling_minutes: float
+    """Time with a pair on screen or being answered, up to the last label."""
+    span_minutes: float
+    """From the first pair to the last label."""
     labels: int
     steps_per_second: float
     """The trainer's env-step rate while the person labelled."""
@@ -109,15 +122,19 @@ def run_seed(browser: Any, out: Path, seed: int, port: int, look: float, options
             while store.get_run(run_id) is None:  # the trainer process creates it
                 time.sleep(POLL_SECONDS)
             budget = int(store.get_run(run_id).config["feedback"])  # type: ignore[union-attr]
-            first_pair = spent_at = None
+            first_pair = spent_at = last_label = None
             wall_first = wall_spent = 0.0
-            no_pair, since = 0.0, time.monotonic()
+            no_pair = paced = 0.0
+            since = tick = time.monotonic()
             while store.get_run(run_id).status not in ("finished", "failed"):  # type: ignore[union-attr]
                 query_id = None if spent_at is not None else page.evaluate(SHOWN)
+                now = time.monotonic()
                 if query_id is None or (rows and query_id == rows[-1][0]):  # the page not yet updated
+                    if first_pair is not None and spent_at is None and page.evaluate(PACED):
+                        paced += now - tick
+                    tick = now
                     page.wait_for_timeout(POLL_SECONDS * 1000 if spent_at is None else 2000)
                     continue
-                now = time.monotonic()
                 if first_pair is None:
                     first_pair, wall_first = now, time.time()
                     page.screenshot(path=str(out / "first-pair.png"))
@@ -129,7 +146,7 @@ def run_seed(browser: Any, out: Path, seed: int, port: int, look: float, options
                 waited = now - since if rows else 0.0
                 page.wait_for_timeout(look * 1000)
                 page.get_by_role("button", name=BUTTONS[choice], exact=True).click()
-                since = time.monotonic()
+                since = tick = last_label = time.monotonic()
                 rows.append((query_id, choice, since - now, waited))
                 if choice != "skip" and sum(r[1] != "skip" for r in rows) >= budget:
                     spent_at, wall_spent = since, time.time()
@@ -147,11 +164,15 @@ def run_seed(browser: Any, out: Path, seed: int, port: int, look: float, options
     shutil.copy(run_dir / "metrics.csv", out / "metrics.csv")
     _write_labels(out, rows)
     span = (spent_at or end) - (first_pair or end)
+    due = span - paced
     evaluations = _evaluations(out / "metrics.csv")
     return SeedResult(
         seed=seed,
         first_pair=(first_pair or end) - url_at,
         no_pair_share=no_pair / span if span > 0 else float("nan"),
+        no_pair_share_due=(no_pair - paced) / due if due > 0 else float("nan"),
+        labelling_minutes=sum(r[2] for r in rows) / 60,
+        span_minutes=((last_label or end) - (first_pair or end)) / 60,
         labels=sum(r[1] != "skip" for r in rows),
         steps_per_second=rate,
         wall_minutes=(end - start) / 60,
@@ -199,20 +220,26 @@ def summary(results: list[SeedResult], look: float, options: list[str]) -> str:
     lines = [
         f"`{' '.join(['rune serve', *options])}` labelled in Chromium by the oracle after {look:g} s a pair.",
         "",
-        "| seed | URL to first pair (s) | no-pair share | labels | steps/s while labelling | wall time (min)"
+        "| seed | URL to first pair (s) | no-pair share | no-pair share while due | labels"
+        " | labelling (min) | labelling span (min) | steps/s while labelling | wall time (min)"
         " | final success (last 3 evals) | evaluations |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
         evals = ", ".join(f"{s:.1f}" for _, s in r.evaluations)
         lines.append(
-            f"| {r.seed} | {r.first_pair:.1f} | {100 * r.no_pair_share:.1f}% | {r.labels}"
-            f" | {r.steps_per_second:.1f} | {r.wall_minutes:.1f} | {r.final_success:.2f} | {evals} |"
+            f"| {r.seed} | {r.first_pair:.1f} | {100 * r.no_pair_share:.1f}%"
+            f" | {100 * r.no_pair_share_due:.1f}% | {r.labels} | {r.labelling_minutes:.1f}"
+            f" | {r.span_minutes:.1f} | {r.steps_per_second:.1f} | {r.wall_minutes:.1f}"
+            f" | {r.final_success:.2f} | {evals} |"
         )
     columns = [
         mean_std([r.first_pair for r in results]),
         mean_std([100 * r.no_pair_share for r in results]) + "%",
+        mean_std([100 * r.no_pair_share_due for r in results]) + "%",
         "",
+        mean_std([r.labelling_minutes for r in results]),
+        mean_std([r.span_minutes for r in results]),
         mean_std([r.steps_per_second for r in results]),
         mean_std([r.wall_minutes for r in results]),
         mean_std([r.final_success for r in results]),
