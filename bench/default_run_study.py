@@ -1,0 +1,187 @@
+"""The default-run study's summary (experiments/default-run/README.md): its declared statistic and rules.
+
+    .venv/bin/python bench/default_run_study.py --out experiments/default-run \\
+      --arms sitting spread spread-retrain [--steps 30000]
+
+Each arm is a `rune experiment` grid under OUT/ARM (`ARM/TASK/METHOD-fF-sS/metrics.csv`). A run
+counts once it has evaluated at `--steps`. Per run: the final success (mean of the last 3
+evaluations), the steps to the learner study's criterion (the first three evaluations in a row
+averaging >= 0.9), the reward model's prequential accuracy at its last retraining and over the
+whole run (each retraining's accuracy on the labels that arrived since the one before, weighted
+by their count), the EPIC distance at the last evaluation, and the run's recorded wall minutes.
+Per arm, method and budget: mean ± std of the final success, the per-seed values, and how many
+seeds end at >= 0.9. Then the two declared rules, for the arms in `--arms`' order: the study's
+(the first arm whose seeds all end at >= 0.9 is the new default), and, where an arm holds both
+`pebble` and `rune` cells at a budget, the paper claim's (RUNE ahead only where every RUNE seed
+ends above every PEBBLE seed). Writes OUT/summary.md and prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import re
+from pathlib import Path
+
+from sac_profiles import first_solved  # bench/ is on the path of a bench script
+
+from rune import metrics
+from rune.experiment import FinalResult, mean_std, read_metrics
+
+CELL = re.compile(r"(?P<method>[a-z-]+)-f(?P<feedback>\d+)-s(?P<seed>\d+)")
+"""A grid cell's folder: METHOD-fFEEDBACK-sSEED."""
+SOLVED = 0.9
+"""A seed's final success at or above this counts as learning the task."""
+LABELS = {"pebble": "PEBBLE", "rune": "PEBBLE + RUNE"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One finished cell's figures."""
+
+    seed: int
+    final: float
+    """Mean success of the last 3 evaluations."""
+    criterion: int | None
+    """Env steps to three evaluations in a row averaging >= 0.9, or None."""
+    prequential_last: float
+    prequential_run: float
+    epic: float
+    """EPIC distance at the last evaluation."""
+    minutes: float
+
+
+def read_run(path: Path, seed: int, steps: int) -> Run | None:
+    """The cell's figures, or None while it has not evaluated at `steps`."""
+    logged = {
+        name: {s: v for s, v in series.items() if s <= steps} for name, series in read_metrics(path).items()
+    }
+    success = logged.get(metrics.EVAL_SUCCESS, {})
+    result = FinalResult.of(logged)
+    if steps not in success or result is None:
+        return None
+    accuracy = logged.get(metrics.REWARD_PREQUENTIAL_ACCURACY, {})
+    counts = logged.get(metrics.REWARD_PREQUENTIAL_LABELS, {})
+    weighted = [(accuracy[s] * counts[s], counts[s]) for s in accuracy if counts.get(s)]
+    epic = logged.get(metrics.REWARD_EPIC, {})
+    seconds = logged.get(metrics.SECONDS, {})
+    return Run(
+        seed=seed,
+        final=result.success,
+        criterion=first_solved(success, window=3),
+        prequential_last=accuracy[max(accuracy)] if accuracy else math.nan,
+        prequential_run=sum(a for a, _ in weighted) / sum(n for _, n in weighted) if weighted else math.nan,
+        epic=epic[max(epic)] if epic else math.nan,
+        minutes=seconds[max(seconds)] / 60 if seconds else math.nan,
+    )
+
+
+def read_arm(arm: Path, steps: int) -> dict[tuple[str, int], list[Run]]:
+    """{(method, feedback): the finished runs, by seed} of one arm's grid."""
+    cells: dict[tuple[str, int], list[Run]] = {}
+    for path in sorted(arm.glob("*/*/metrics.csv")):
+        match = CELL.fullmatch(path.parent.name)
+        if match is None:
+            continue
+        run = read_run(path, int(match["seed"]), steps)
+        if run is not None:
+            cells.setdefault((match["method"], int(match["feedback"])), []).append(run)
+    return {key: sorted(runs, key=lambda r: r.seed) for key, runs in cells.items()}
+
+
+def _each(runs: list[Run], figure: str, fmt: str) -> str:
+    return ", ".join("-" if math.isnan(v := getattr(r, figure)) else format(v, fmt) for r in runs)
+
+
+def _steps(step: int | None) -> str:
+    return "not met" if step is None else f"{step / 1000:g}k"
+
+
+def study_rule(arms: dict[str, dict[tuple[str, int], list[Run]]]) -> str:
+    """The study's verdict: the first arm whose seeds all end >= 0.9, else the closest."""
+    finals = {name: [r.final for runs in cells.values() for r in runs] for name, cells in arms.items()}
+    for name, values in finals.items():
+        if values and all(v >= SOLVED for v in values):
+            return f"New default: `{name}`, the first arm whose {len(values)} seeds all end at >= {SOLVED}."
+    ranked = [n for n in finals if finals[n]]
+    if not ranked:
+        return "No arm has finished a run yet."
+    best = max(ranked, key=lambda n: (sum(v >= SOLVED for v in finals[n]), mean_std(finals[n])[0]))
+    met = sum(v >= SOLVED for v in finals[best])
+    text = (
+        f"No arm ends at >= {SOLVED} on every seed. Closest: `{best}`, {met} of {len(finals[best])} seeds"
+        f" (mean {mean_std(finals[best])[0]:.2f})"
+    )
+    first = next(iter(arms))
+    if best == first:
+        return f"{text}, itself the first arm: the default stays `{first}`."
+    by_seed = {n: {r.seed: r.final for runs in arms[n].values() for r in runs} for n in (first, best)}
+    seeds = sorted(by_seed[first].keys() & by_seed[best].keys())
+    beats = bool(seeds) and all(by_seed[best][s] > by_seed[first][s] for s in seeds)
+    verdict = "beats" if beats else "does not beat"
+    return f"{text}; it {verdict} `{first}` on every seed, so the default is `{best if beats else first}`."
+
+
+def claim_rule(cells: dict[tuple[str, int], list[Run]]) -> list[str]:
+    """The paper claim's verdict at each budget with both methods: RUNE ahead only where every RUNE
+    seed ends above every PEBBLE seed."""
+    lines = []
+    for feedback in sorted({f for m, f in cells if m == "rune" and ("pebble", f) in cells}, reverse=True):
+        rune, pebble = ([r.final for r in cells[(m, feedback)]] for m in ("rune", "pebble"))
+        ahead = min(rune) > max(pebble)
+        verdict = "RUNE ahead (no overlap)" if ahead else "no difference shown (the seeds overlap)"
+        lines.append(
+            f"- {feedback} labels: {verdict}; PEBBLE + RUNE {mean_std(rune)[0]:.2f} over {len(rune)} seeds,"
+            f" PEBBLE {mean_std(pebble)[0]:.2f} over {len(pebble)}."
+        )
+    return lines
+
+
+def summary(out: Path, arm_names: list[str], steps: int) -> str:
+    """The markdown summary of the arms under `out`."""
+    arms = {name: read_arm(out / name, steps) for name in arm_names}
+    lines = [
+        f"Runs cut at {steps} steps. Final success: the mean of the last 3 evaluations (10 episodes each).",
+        "Prequential accuracy: the reward model's on the labels that arrived since its last retraining,"
+        " at its last retraining and over the run; EPIC at the last evaluation.",
+        "",
+        "| arm | method | labels | final success | per seed | seeds >= 0.9 | criterion per seed"
+        " | prequential, last | prequential, run | EPIC, end | wall minutes |",
+        "| --- | --- | ---: | ---: | --- | ---: | --- | --- | --- | --- | --- |",
+    ]
+    for name, cells in arms.items():
+        for (method, feedback), runs in sorted(cells.items(), key=lambda kv: (kv[0][0], -kv[0][1])):
+            finals = [r.final for r in runs]
+            mean, std = mean_std(finals)
+            lines.append(
+                f"| {name} | {LABELS.get(method, method)} | {feedback} | {mean:.2f} ± {std:.2f}"
+                f" | {_each(runs, 'final', '.2f')} | {sum(v >= SOLVED for v in finals)} of {len(runs)}"
+                f" | {', '.join(_steps(r.criterion) for r in runs)}"
+                f" | {_each(runs, 'prequential_last', '.2f')} | {_each(runs, 'prequential_run', '.2f')}"
+                f" | {_each(runs, 'epic', '.2f')}"
+                f" | {_each(runs, 'minutes', '.1f')} |"
+            )
+    lines += ["", study_rule(arms)]
+    for name, cells in arms.items():
+        if claims := claim_rule(cells):
+            lines += ["", f"The paper's claim in `{name}`:", *claims]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True, help="the study's folder")
+    parser.add_argument("--arms", nargs="+", required=True, help="arm folders, in the rule's order")
+    parser.add_argument("--steps", type=int, default=30_000, help="the runs' length in env steps")
+    args = parser.parse_args()
+    missing = [arm for arm in args.arms if not (args.out / arm).is_dir()]
+    if missing:
+        raise SystemExit(f"default_run_study: no folder {args.out / missing[0]}: run that arm first (README)")
+    text = summary(args.out, args.arms, args.steps)
+    (args.out / "summary.md").write_text(text)
+    print(text, end="")
+
+
+if __name__ == "__main__":
+    main()
