@@ -113,25 +113,25 @@ def plot(
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
     fig.suptitle(title)
-    for profile, series in runs.items():
+    for i, (profile, series) in enumerate(runs.items()):
+        colour = f"C{i % 10}"  # the profile's colour in both panels, drawn or not in the second
         per_step: dict[int, list[float]] = {}
         for one in series:
             for step, value in one.get(metrics.EVAL_SUCCESS, {}).items():
                 per_step.setdefault(step, []).append(value)
         steps = sorted(per_step)
         mean = [statistics.mean(per_step[s]) for s in steps]
-        std = [statistics.pstdev(per_step[s]) for s in steps]
+        std = [statistics.stdev(per_step[s]) if len(per_step[s]) > 1 else 0.0 for s in steps]
         ms = step_ms.get(profile)
         for ax, scale in ((axes[0], 1.0), (axes[1], None if ms is None else ms / 1e3 / 60)):
             if scale is None:
                 continue
             x = [s * scale for s in steps]
-            (line,) = ax.plot(
-                x, mean, "--" if profile in dashed else "-", label=f"{profile} ({len(series)} seeds)"
-            )
+            style = "--" if profile in dashed else "-"
+            ax.plot(x, mean, style, color=colour, label=f"{profile} ({len(series)} seeds)")
             low = [m - d for m, d in zip(mean, std, strict=True)]
             high = [m + d for m, d in zip(mean, std, strict=True)]
-            ax.fill_between(x, low, high, color=line.get_color(), alpha=0.15, linewidth=0)
+            ax.fill_between(x, low, high, color=colour, alpha=0.15, linewidth=0)
     axes[0].set(xlabel="environment steps", ylabel="success rate (10 episodes)")
     axes[1].set(xlabel="minutes of one run alone on the idle machine", ylabel="success rate (10 episodes)")
     for ax in axes:
