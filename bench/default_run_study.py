@@ -4,7 +4,8 @@
       --arms sitting spread spread-retrain [--steps 30000]
 
 Each arm is a `rune experiment` grid under OUT/ARM (`ARM/TASK/METHOD-fF-sS/metrics.csv`). A run
-counts once it has evaluated at `--steps`. Per run: the final success (mean of the last 3
+counts once it has evaluated at `--steps`, and the study's rule waits for `--seeds` (3) runs an
+arm. Per run: the final success (mean of the last 3
 evaluations), the steps to the learner study's criterion (the first three evaluations in a row
 averaging >= 0.9), the reward model's prequential accuracy at its last retraining and over the
 whole run (each retraining's accuracy on the labels that arrived since the one before, weighted
@@ -98,15 +99,19 @@ def _steps(step: int | None) -> str:
     return "not met" if step is None else f"{step / 1000:g}k"
 
 
-def study_rule(arms: dict[str, dict[tuple[str, int], list[Run]]]) -> str:
-    """The study's verdict: the first arm whose seeds all end >= 0.9, else the closest."""
+def study_rule(arms: dict[str, dict[tuple[str, int], list[Run]]], seeds: int) -> str:
+    """The study's verdict once each arm has `seeds` finished runs: the first arm whose seeds all
+    end >= 0.9, else the closest."""
     finals = {name: [r.final for runs in cells.values() for r in runs] for name, cells in arms.items()}
     for name, values in finals.items():
-        if values and all(v >= SOLVED for v in values):
+        if len(values) < seeds and all(v >= SOLVED for v in values):
+            return f"Not decided yet: `{name}` has {len(values)} of its {seeds} seeds finished."
+        if all(v >= SOLVED for v in values):
             return f"New default: `{name}`, the first arm whose {len(values)} seeds all end at >= {SOLVED}."
-    ranked = [n for n in finals if finals[n]]
-    if not ranked:
-        return "No arm has finished a run yet."
+    if unfinished := [n for n, values in finals.items() if len(values) < seeds]:
+        name = unfinished[0]
+        return f"Not decided yet: `{name}` has {len(finals[name])} of its {seeds} seeds finished."
+    ranked = list(finals)
     best = max(ranked, key=lambda n: (sum(v >= SOLVED for v in finals[n]), mean_std(finals[n])[0]))
     met = sum(v >= SOLVED for v in finals[best])
     text = (
@@ -138,7 +143,7 @@ def claim_rule(cells: dict[tuple[str, int], list[Run]]) -> list[str]:
     return lines
 
 
-def summary(out: Path, arm_names: list[str], steps: int) -> str:
+def summary(out: Path, arm_names: list[str], steps: int, seeds: int) -> str:
     """The markdown summary of the arms under `out`."""
     arms = {name: read_arm(out / name, steps) for name in arm_names}
     lines = [
@@ -162,7 +167,7 @@ def summary(out: Path, arm_names: list[str], steps: int) -> str:
                 f" | {_each(runs, 'epic', '.2f')}"
                 f" | {_each(runs, 'minutes', '.1f')} |"
             )
-    lines += ["", study_rule(arms)]
+    lines += ["", study_rule(arms, seeds)]
     for name, cells in arms.items():
         if claims := claim_rule(cells):
             lines += ["", f"The paper's claim in `{name}`:", *claims]
@@ -174,11 +179,12 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True, help="the study's folder")
     parser.add_argument("--arms", nargs="+", required=True, help="arm folders, in the rule's order")
     parser.add_argument("--steps", type=int, default=30_000, help="the runs' length in env steps")
+    parser.add_argument("--seeds", type=int, default=3, help="finished seeds an arm needs for the rule")
     args = parser.parse_args()
     missing = [arm for arm in args.arms if not (args.out / arm).is_dir()]
     if missing:
         raise SystemExit(f"default_run_study: no folder {args.out / missing[0]}: run that arm first (README)")
-    text = summary(args.out, args.arms, args.steps)
+    text = summary(args.out, args.arms, args.steps, args.seeds)
     (args.out / "summary.md").write_text(text)
     print(text, end="")
 
