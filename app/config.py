@@ -20,10 +20,12 @@ SITTING_RUN = TrainConfig(
     threads=1,
     threads_when_spent=2,
     show_eval=True,
+    learner="crossq",
 )
 """`rune serve`'s default run, sized for one person in one sitting on a laptop's two cores: pairs
 from the end of the 1k random seed steps, kept ready ahead of the person, 200 labels paced over
-the first 35% of 30k steps, the reward model retrained every 10 labels; the trainer on one core
+the first 35% of 30k steps, the reward model retrained every 10 labels, CrossQ as the learner
+(`--learner crossq`: the default-run study, experiments/default-run/); the trainer on one core
 and the clips on the other while labels are asked, the trainer on both once the budget is spent;
 each evaluation's first episode kept for the page to show."""
 
@@ -41,8 +43,8 @@ class ServeConfig:
         default_factory=lambda: SITTING_RUN
     )
     """The run the app trains (default: door-close-v3, RUNE, 200 labels over 30k steps on the
-    continuous schedule, people as the teacher; `--schedule sessions --feedback 1000 --steps 500000
-    --unsup-steps 9000` is the paper's run)."""
+    continuous schedule, people as the teacher, CrossQ as the learner; `--schedule sessions
+    --feedback 1000 --steps 500000 --unsup-steps 9000 --learner paper` is the paper's run)."""
     lease_seconds: float = 300.0
     """A shown pair returns to the queue this long after the tab's last click or key press."""
     prerender: int = 3

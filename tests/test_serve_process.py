@@ -131,7 +131,8 @@ def test_of_two_launches_at_once_exactly_one_runs(tmp_path: Path, other: str) ->
         [loser] = [p for p in launches if p.poll() is not None]
         [winner] = [p for p in launches if p is not loser]
         _, refusal = loser.communicate(timeout=10)
-        assert loser.returncode == 2 and refusal.strip().count("\n") == 0, refusal
+        said = [line for line in refusal.strip().splitlines() if not line.startswith("rune: note:")]
+        assert loser.returncode == 2 and len(said) == 1, refusal  # a one-line refusal, notes aside
         assert f"{run_dir} is being trained by process {winner.pid}:" in refusal  # the one to stop
         assert _wait_for(lambda: (run_dir / "checkpoint.pt").exists(), 120)  # the winner trains
         time.sleep(2)  # where the loser's watch would have marked the run failed
