@@ -100,32 +100,51 @@ def _steps(step: int | None) -> str:
 
 
 def study_rule(arms: dict[str, dict[tuple[str, int], list[Run]]], seeds: int) -> str:
-    """The study's verdict once each arm has `seeds` finished runs: the first arm whose seeds all
-    end >= 0.9, else the closest."""
-    finals = {name: [r.final for runs in cells.values() for r in runs] for name, cells in arms.items()}
-    for name, values in finals.items():
-        if len(values) < seeds and all(v >= SOLVED for v in values):
-            return f"Not decided yet: `{name}` has {len(values)} of its {seeds} seeds finished."
-        if all(v >= SOLVED for v in values):
-            return f"New default: `{name}`, the first arm whose {len(values)} seeds all end at >= {SOLVED}."
-    if unfinished := [n for n, values in finals.items() if len(values) < seeds]:
-        name = unfinished[0]
-        return f"Not decided yet: `{name}` has {len(finals[name])} of its {seeds} seeds finished."
-    ranked = list(finals)
-    best = max(ranked, key=lambda n: (sum(v >= SOLVED for v in finals[n]), mean_std(finals[n])[0]))
-    met = sum(v >= SOLVED for v in finals[best])
-    text = (
-        f"No arm ends at >= {SOLVED} on every seed. Closest: `{best}`, {met} of {len(finals[best])} seeds"
-        f" (mean {mean_std(finals[best])[0]:.2f})"
+    """The study's verdict, once the runs still to come cannot change it: the first arm whose
+    `seeds` seeds all end >= 0.9; else the first arm, unless another beats it on every seed."""
+    by_seed = {
+        name: {r.seed: r.final for runs in cells.values() for r in runs} for name, cells in arms.items()
+    }
+    for name, finals in by_seed.items():
+        if all(v >= SOLVED for v in finals.values()):
+            if len(finals) < seeds:
+                return (
+                    f"Not decided yet: `{name}` has {len(finals)} of its {seeds} seeds finished, all passing."
+                )
+            return f"New default: `{name}`, the first arm whose {len(finals)} seeds all end at >= {SOLVED}."
+    first, *others = by_seed
+    if len(by_seed[first]) < seeds:
+        return f"Not decided yet: `{first}` has {len(by_seed[first])} of its {seeds} seeds finished."
+
+    def could_beat_first(name: str) -> bool:
+        """Whether `name` beats the first arm on every seed, or still can (the first arm's seeds
+        it has not finished are below 1)."""
+        finals, base = by_seed[name], by_seed[first]
+        return all(finals[s] > base[s] for s in finals if s in base) and all(
+            base[s] < 1 for s in base if s not in finals
+        )
+
+    def described(name: str) -> str:
+        finals = list(by_seed[name].values())
+        met = sum(v >= SOLVED for v in finals)
+        return f"`{name}` {met} of {len(finals)} seeds at >= {SOLVED} (mean {mean_std(finals)[0]:.2f})"
+
+    arms_seen = "; ".join(described(name) for name in by_seed)
+    pending = [n for n in others if len(by_seed[n]) < seeds and could_beat_first(n)]
+    if pending:
+        return f"Not decided yet: `{pending[0]}` can still beat `{first}` on every seed ({arms_seen})."
+    closest = max(
+        by_seed,
+        key=lambda n: (sum(v >= SOLVED for v in by_seed[n].values()), mean_std(list(by_seed[n].values()))[0]),
     )
-    first = next(iter(arms))
-    if best == first:
-        return f"{text}, itself the first arm: the default stays `{first}`."
-    by_seed = {n: {r.seed: r.final for runs in arms[n].values() for r in runs} for n in (first, best)}
-    seeds = sorted(by_seed[first].keys() & by_seed[best].keys())
-    beats = bool(seeds) and all(by_seed[best][s] > by_seed[first][s] for s in seeds)
-    verdict = "beats" if beats else "does not beat"
-    return f"{text}; it {verdict} `{first}` on every seed, so the default is `{best if beats else first}`."
+    beats = closest != first and could_beat_first(closest)
+    default = closest if beats else first
+    how = "beats" if beats else "is the first arm" if closest == first else "does not beat"
+    return (
+        f"No arm ends at >= {SOLVED} on every seed ({arms_seen}). The closest, `{closest}`, {how}"
+        f"{f' `{first}` on every seed' if closest != first else ''}; no run still to come can change the"
+        f" default: it is `{default}`."
+    )
 
 
 def claim_rule(cells: dict[tuple[str, int], list[Run]]) -> list[str]:
