@@ -3,10 +3,10 @@
     .venv/bin/python bench/reliability_experiment.py --out experiments/reliability --seeds 0 1 2 \\
       [--workers 2] [--summary-only] [--smoke]
 
-door-close-v3 at `rune train`'s default run (1000 labels in sessions of 50 every 10k of 500k
-environment steps, the paper's door-close script), 10% of the pairs also asked of a second
-labeller and 5% asked again of the same one (`--overlap 0.1 --repeat 0.05`), in four arms, each
-an ordinary `rune experiment` grid under OUT/ARM:
+door-close-v3 at `rune serve`'s default run, headless (`DEFAULT_RUN`: 200 labels over 30k
+environment steps on the continuous schedule, CrossQ as the learner), 10% of the pairs also asked
+of a second labeller and 5% asked again of the same one (`--overlap 0.1 --repeat 0.05`), in five
+arms, each an ordinary `rune experiment` grid under OUT/ARM:
 
 - `careful`: two `oracle` labellers share the whole budget (a ceiling);
 - `excluded`: two `oracle` and one `mistake` labeller with eps = 0.4 share it, the careless one's
@@ -34,8 +34,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from app.config import SITTING_RUN
 from rune import crowd
-from rune.config import TrainConfig
+from rune.config import TeacherConfig, TrainConfig
 from rune.experiment import ExperimentConfig, FinalResult, experiment_main, grid, read_metrics
 from rune.reliability import LabellerReliability
 from rune.rundir import METRICS_CSV
@@ -78,9 +79,16 @@ SMOKE = TrainConfig(
 """A run small enough to check the pipeline in seconds (numbers meaningless)."""
 
 
+DEFAULT_RUN = dataclasses.replace(
+    SITTING_RUN, teacher=TeacherConfig("oracle"), threads=1, threads_when_spent=1, show_eval=False
+)
+"""`rune serve`'s default run, headless: scripted labellers instead of people, one torch thread
+(two runs share the two cores), no evaluation clips kept for a page."""
+
+
 def arm_config(out: Path, arm: str, seeds: Sequence[int], workers: int, smoke: bool) -> ExperimentConfig:
     """The `rune experiment` grid of one arm."""
-    run = SMOKE if smoke else TrainConfig()
+    run = SMOKE if smoke else DEFAULT_RUN
     defaults = TrainConfig()
     # The grid sets the task and the budget of each cell; the base keeps the defaults of those.
     base = dataclasses.replace(run, task=defaults.task, feedback=defaults.feedback, **CHECKS, **ARMS[arm])  # type: ignore[arg-type]
