@@ -1,20 +1,25 @@
 """The default-run study's summary (experiments/default-run/README.md): its declared statistic and rules.
 
     .venv/bin/python bench/default_run_study.py --out experiments/default-run \\
-      --arms sitting spread spread-retrain [--steps 30000]
+      --arms sitting spread spread-retrain [--steps 30000] [--seeds 3] [--rule study|claim]
 
 Each arm is a `rune experiment` grid under OUT/ARM (`ARM/TASK/METHOD-fF-sS/metrics.csv`). A run
-counts once it has evaluated at `--steps`, and the study's rule waits for `--seeds` (3) runs an
-arm. Per run: the final success (mean of the last 3
+counts once it has evaluated at `--steps`. Per run: the final success (mean of the last 3
 evaluations), the steps to the learner study's criterion (the first three evaluations in a row
 averaging >= 0.9), the reward model's prequential accuracy at its last retraining and over the
 whole run (each retraining's accuracy on the labels that arrived since the one before, weighted
 by their count), the EPIC distance at the last evaluation, and the run's recorded wall minutes.
 Per arm, method and budget: mean ± std of the final success, the per-seed values, and how many
-seeds end at >= 0.9. Then the two declared rules, for the arms in `--arms`' order: the study's
-(the first arm whose seeds all end at >= 0.9 is the new default), and, where an arm holds both
-`pebble` and `rune` cells at a budget, the paper claim's (RUNE ahead only where every RUNE seed
-ends above every PEBBLE seed). Writes OUT/summary.md and prints it.
+seeds end at >= 0.9. Then one of the two declared rules, for the arms in `--arms`' order:
+
+- `study`: the first arm whose `--seeds` seeds all end at >= 0.9 is the new default; else the
+  first arm, unless the closest beats it on every seed; said only once the runs still to come
+  cannot change it;
+- `claim`: where an arm holds both `pebble` and `rune` cells at a budget, RUNE is ahead only where
+  every RUNE seed ends above every PEBBLE seed; and each later arm's RUNE runs at 200 labels (the
+  `mistake` teacher's) are read against the first arm's the same way.
+
+Writes OUT/RULE.md and prints it.
 """
 
 from __future__ import annotations
@@ -162,7 +167,7 @@ def claim_rule(cells: dict[tuple[str, int], list[Run]]) -> list[str]:
     return lines
 
 
-def summary(out: Path, arm_names: list[str], steps: int, seeds: int) -> str:
+def summary(out: Path, arm_names: list[str], steps: int, seeds: int, rule: str = "study") -> str:
     """The markdown summary of the arms under `out`."""
     arms = {name: read_arm(out / name, steps) for name in arm_names}
     lines = [
@@ -186,11 +191,36 @@ def summary(out: Path, arm_names: list[str], steps: int, seeds: int) -> str:
                 f" | {_each(runs, 'epic', '.2f')}"
                 f" | {_each(runs, 'minutes', '.1f')} |"
             )
-    lines += ["", study_rule(arms, seeds)]
+    if rule == "study":
+        return "\n".join([*lines, "", study_rule(arms, seeds)]) + "\n"
     for name, cells in arms.items():
         if claims := claim_rule(cells):
             lines += ["", f"The paper's claim in `{name}`:", *claims]
+    first, *others = arms
+    for name in others:
+        if reading := against_oracle(arms[first], arms[name], name):
+            lines += ["", reading]
     return "\n".join(lines) + "\n"
+
+
+def against_oracle(
+    oracle: dict[tuple[str, int], list[Run]], other: dict[tuple[str, int], list[Run]], name: str
+) -> str:
+    """Another teacher's RUNE runs at 200 labels read against the first arm's (the oracle's), the
+    claim's way: a difference only where the seeds do not overlap."""
+    key = ("rune", 200)
+    if key not in oracle or key not in other:
+        return ""
+    base, runs = ([r.final for r in cells[key]] for cells in (oracle, other))
+    if min(runs) > max(base) or max(runs) < min(base):
+        verdict = "above" if min(runs) > max(base) else "below"
+        text = f"every `{name}` seed {verdict} every oracle seed"
+    else:
+        text = "no difference shown (the seeds overlap)"
+    return (
+        f"`{name}` against the oracle, PEBBLE + RUNE at 200 labels: {text}; {mean_std(runs)[0]:.2f}"
+        f" over {len(runs)} seeds against {mean_std(base)[0]:.2f} over {len(base)}."
+    )
 
 
 def main() -> None:
@@ -199,12 +229,15 @@ def main() -> None:
     parser.add_argument("--arms", nargs="+", required=True, help="arm folders, in the rule's order")
     parser.add_argument("--steps", type=int, default=30_000, help="the runs' length in env steps")
     parser.add_argument("--seeds", type=int, default=3, help="finished seeds an arm needs for the rule")
+    parser.add_argument(
+        "--rule", choices=("study", "claim"), default="study", help="the study's rule, or the paper claim's"
+    )
     args = parser.parse_args()
     missing = [arm for arm in args.arms if not (args.out / arm).is_dir()]
     if missing:
         raise SystemExit(f"default_run_study: no folder {args.out / missing[0]}: run that arm first (README)")
-    text = summary(args.out, args.arms, args.steps, args.seeds)
-    (args.out / "summary.md").write_text(text)
+    text = summary(args.out, args.arms, args.steps, args.seeds, args.rule)
+    (args.out / f"{args.rule}.md").write_text(text)
     print(text, end="")
 
 
