@@ -356,11 +356,8 @@ class SAC:
         self.critic, self.critic_target = self._new_critics(init)
         self.critic_opt = self._adam(self.critic.parameters(), self.config.critic_lr)
         if batch is not None and self.resets_from_batch:
-            obs, next_obs = self.normalise(batch.obs), self.normalise(batch.next_obs)
-            with torch.no_grad():
-                next_act, _ = self.actor.sample(next_obs, self.generator)
-            joint = torch.cat([torch.cat([obs, batch.act], -1), torch.cat([next_obs, next_act], -1)])
-            set_batch_statistics(self.critic, joint)  # as `update_critic`'s joint pass sees them
+            current, following, _ = self._state_actions(batch)
+            set_batch_statistics(self.critic, torch.cat([current, following]))  # `update_critic`'s joint pass
 
     def normalise(self, obs: torch.Tensor) -> torch.Tensor:
         """Observations as actor and critics see them (standardised with `obs_norm`)."""
@@ -372,17 +369,22 @@ class SAC:
         actions = self.actor.act(self.normalise(obs.view(-1, self.obs_dim)), self.generator, deterministic)
         return actions[0] if single else actions
 
-    def update_critic(self, batch: Batch, beta: float) -> CriticStats:
-        """One TD step on both critics towards r_ext + beta * r_int + gamma * soft V(s')."""
+    def _state_actions(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The critics' inputs: current state-actions, next states with actions the actor samples
+        for them, and those actions' log-probabilities."""
         obs, next_obs = self.normalise(batch.obs), self.normalise(batch.next_obs)
         with torch.no_grad():
             next_act, next_log_prob = self.actor.sample(next_obs, self.generator)
-        current, following = torch.cat([obs, batch.act], -1), torch.cat([next_obs, next_act], -1)
+        return torch.cat([obs, batch.act], -1), torch.cat([next_obs, next_act], -1), next_log_prob
+
+    def update_critic(self, batch: Batch, beta: float) -> CriticStats:
+        """One TD step on both critics towards r_ext + beta * r_int + gamma * soft V(s')."""
+        current, following, next_log_prob = self._state_actions(batch)
         if self.critic_target is None:
             # CrossQ: one pass over both halves in training mode, so the batch statistics are those
             # of their mixture; the next half's values are targets only.
             self.critic.train()
-            q, next_q = self.critic(torch.cat([current, following])).squeeze(-1).split(len(obs), dim=1)
+            q, next_q = self.critic(torch.cat([current, following])).squeeze(-1).split(len(current), dim=1)
             self.critic.eval()
             next_q = next_q.detach()
         else:
