@@ -152,6 +152,10 @@ def study_rule(arms: dict[str, dict[tuple[str, int], list[Run]]], seeds: int) ->
     )
 
 
+def _seeds(count: int) -> str:
+    return f"{count} seed" if count == 1 else f"{count} seeds"
+
+
 def claim_rule(cells: dict[tuple[str, int], list[Run]]) -> list[str]:
     """The paper claim's verdict at each budget with both methods: RUNE ahead only where every RUNE
     seed ends above every PEBBLE seed."""
@@ -161,7 +165,7 @@ def claim_rule(cells: dict[tuple[str, int], list[Run]]) -> list[str]:
         ahead = min(rune) > max(pebble)
         verdict = "RUNE ahead (no overlap)" if ahead else "no difference shown (the seeds overlap)"
         lines.append(
-            f"- {feedback} labels: {verdict}; PEBBLE + RUNE {mean_std(rune)[0]:.2f} over {len(rune)} seeds,"
+            f"- {feedback} labels: {verdict}; PEBBLE + RUNE {mean_std(rune)[0]:.2f} over {_seeds(len(rune))},"
             f" PEBBLE {mean_std(pebble)[0]:.2f} over {len(pebble)}."
         )
     return lines
@@ -219,7 +223,7 @@ def against_oracle(
         text = "no difference shown (the seeds overlap)"
     return (
         f"`{name}` against the oracle, PEBBLE + RUNE at 200 labels: {text}; {mean_std(runs)[0]:.2f}"
-        f" over {len(runs)} seeds against {mean_std(base)[0]:.2f} over {len(base)}."
+        f" over {_seeds(len(runs))} against {mean_std(base)[0]:.2f} over {len(base)}."
     )
 
 
