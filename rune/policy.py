@@ -6,9 +6,11 @@
     action = policy(obs)                                  # (39,) -> (4,), or (B, 39) -> (B, 4)
 
 A policy file (`rune.weights`) holds the SAC actor's layers, `net.weights.{i}` (1, in, out) and
-`net.biases.{i}` (1, 1, out), and, where the run standardised observations (`--sac.obs-norm`),
-`obs_norm.mean` and `obs_norm.var`; its JSON record holds `PolicyFileInfo`'s fields and `model`,
-the maths in words. Actions are `tanh(mean)` (deterministic) or `tanh(mean + std * noise)`
+`net.biases.{i}` (1, 1, out) (`net.layers.weights.{i}` and `net.layers.biases.{i}` where the actor
+has batch renormalisation, `--sac.actor-norm batch-renorm`, with each layer's input statistics
+and affine map in `net.norms.{i}.*`), and, where the run standardised observations
+(`--sac.obs-norm`), `obs_norm.mean` and `obs_norm.var`; its JSON record holds `PolicyFileInfo`'s
+fields and `model`, the maths in words. Actions are `tanh(mean)` (deterministic) or `tanh(mean + std * noise)`
 (sampled), with `mean, log_std` the two halves of the network's output and `log_std` squashed into
 `[log_std_min, log_std_max]` as in training, so the file acts exactly as the run's agent does.
 """
@@ -23,23 +25,34 @@ from typing import Any
 import numpy as np
 import torch
 
-from rune.nets import RunningNorm
+from rune.nets import RunningNorm, StackedBatchRenorm
 from rune.sac import Actor, SACConfig
 from rune.trained import TrainedRun, TrainedRunError, read_trained_run
 from rune.weights import WeightsFileError, check_suffix, known_fields, load_weights, save_weights
 
 POLICY_FORMAT = "rune-policy"
 """The `format` of a policy file's record."""
-POLICY_FORMAT_VERSION = 1
-"""Version of the policy file's layout; a loader refuses newer files."""
+POLICY_FORMAT_VERSION = 2
+"""Version of the policy file's layout; a loader refuses newer files. Version 2 added actors with
+batch renormalisation; a plain actor's file is still written as version 1, which older rune reads."""
 
-MODEL_DESCRIPTION = (
-    "x = (obs - obs_norm.mean) / sqrt(obs_norm.var + obs_norm_eps) if obs_norm else obs;"
-    " h = relu(h @ net.weights.i[0] + net.biases.i[0]) for each hidden layer, the last layer without relu;"
+_ACTIONS = (
     " mean, u = split(h, 2); log_std = log_std_min + (log_std_max - log_std_min) * (tanh(u) + 1) / 2;"
     " action = tanh(mean) (deterministic) or tanh(mean + exp(log_std) * normal noise) (sampled)"
 )
-"""The record's `model` entry: how the tensors compute an action, for readers outside rune."""
+_OBSERVATIONS = "x = (obs - obs_norm.mean) / sqrt(obs_norm.var + obs_norm_eps) if obs_norm else obs;"
+MODEL_DESCRIPTIONS: dict[str, str] = {
+    "none": _OBSERVATIONS
+    + " h = relu(h @ net.weights.i[0] + net.biases.i[0]) for each hidden layer, the last layer without relu;"
+    + _ACTIONS,
+    "batch-renorm": _OBSERVATIONS
+    + " before each layer i, h = (h - net.norms.i.running_mean[0]) / sqrt(net.norms.i.running_var[0]"
+    + " + actor_norm_eps) * net.norms.i.scale[0] + net.norms.i.bias[0];"
+    + " then h = relu(h @ net.layers.weights.i[0] + net.layers.biases.i[0]), the last layer without relu;"
+    + _ACTIONS,
+}
+"""The record's `model` entry for each `actor_norm`: how the tensors compute an action, for
+readers outside rune."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +75,10 @@ class PolicyFileInfo:
     """Whether observations are standardised by the file's `obs_norm.mean` and `obs_norm.var`."""
     obs_norm_eps: float = 1e-8
     """Added to the variance before its square root."""
+    actor_norm: str = "none"
+    """The actor's normalisation (`--sac.actor-norm`): `none`, or `batch-renorm`."""
+    actor_norm_eps: float = 1e-3
+    """With `batch-renorm`: added to each layer's running variance before its square root."""
     algorithm: str = "sac"
     """The RL algorithm that trained the actor."""
     task: str | None = None
@@ -173,6 +190,7 @@ def _modules(info: PolicyFileInfo, tensors: dict[str, torch.Tensor]) -> tuple[Ac
         n_hidden_layers=info.n_hidden_layers,
         log_std_min=info.log_std_min,
         log_std_max=info.log_std_max,
+        actor_norm=info.actor_norm,  # type: ignore[arg-type]  # SACConfig refuses an unknown one
     )
     actor = Actor(info.obs_dim, info.act_dim, config, torch.Generator().manual_seed(0))
     actor.load_state_dict({name: t for name, t in tensors.items() if name.startswith("net.")})
@@ -198,11 +216,12 @@ def policy_from_run(run: TrainedRun) -> tuple[dict[str, torch.Tensor], PolicyFil
             f"run {run.run_id!r} was trained with --algo {run.config.algo}: policy export covers SAC runs"
         )
     actor = agent["actor"]
-    layers = sum(name.startswith("net.weights.") for name in actor)
-    _, obs_dim, hidden = actor["net.weights.0"].shape
-    act_dim = int(actor[f"net.weights.{layers - 1}"].shape[-1]) // 2
-    norm = agent.get("obs_norm")
     sac = run.config.sac
+    weights = "net.layers.weights." if sac.actor_norm == "batch-renorm" else "net.weights."
+    layers = sum(name.startswith(weights) for name in actor)
+    _, obs_dim, hidden = actor[f"{weights}0"].shape
+    act_dim = int(actor[f"{weights}{layers - 1}"].shape[-1]) // 2
+    norm = agent.get("obs_norm")
     info = PolicyFileInfo(
         obs_dim=int(obs_dim),
         act_dim=act_dim,
@@ -212,6 +231,8 @@ def policy_from_run(run: TrainedRun) -> tuple[dict[str, torch.Tensor], PolicyFil
         log_std_max=sac.log_std_max,
         obs_norm=norm is not None,
         obs_norm_eps=RunningNorm(1).eps,
+        actor_norm=sac.actor_norm,
+        actor_norm_eps=StackedBatchRenorm(1, 1).eps,
         task=run.config.task,
         goals=run.config.goals,
         max_episode_steps=run.config.max_episode_steps,
@@ -240,9 +261,9 @@ def save_policy(path: Path, tensors: dict[str, torch.Tensor], info: PolicyFileIn
     check_suffix(Path(path), "policy")
     record = {
         "format": POLICY_FORMAT,
-        "format_version": POLICY_FORMAT_VERSION,
+        "format_version": 1 if info.actor_norm == "none" else POLICY_FORMAT_VERSION,
         **dataclasses.asdict(info),
-        "model": MODEL_DESCRIPTION,
+        "model": MODEL_DESCRIPTIONS[info.actor_norm],
     }
     save_weights(Path(path), tensors, record)
 

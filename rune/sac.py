@@ -7,14 +7,16 @@ The critics come in kinds (`--sac.critic`, `CRITICS`). `crossq` follows sb3-cont
 (Bhatt et al., ICLR 2024): batch renormalisation before every critic layer with its momentum 0.01,
 eps 1e-3, r/d clipping 3/5 and 100k warm-up calls, no target critics, current and next
 state-actions through the critics as one batch in training mode and the actor's step in eval mode.
-It differs where the rest of the learner is the paper SAC's: the actor stays a plain MLP
-(sb3-contrib's has batch renormalisation too) with its log-std squashed into [-5, 2] (clamped to
-[-20, 2] there); the temperature starts at 0.1 and learns at 1e-4 (1.0 and 1e-3 there) with the
-run's `adam_betas` (torch's there); weights start orthogonal; the run's seed steps come first (100
-there); and the sizes are the run's (sb3-contrib's critics are 1024x2, the paper's 2048x2), so
-that a step costs what the paper SAC's does here. After PEBBLE's critic reset the fresh critics'
-running statistics start from the replay's (`reset_critic`), which the reference, with no reset,
-has no counterpart for. `simba` follows SimBa (Lee et al., ICLR 2025)
+It differs where the rest of the learner is the paper SAC's: the actor stays a plain MLP unless
+`--sac.actor-norm batch-renorm` gives it sb3-contrib's batch renormalisation (before every layer,
+its statistics learnt in the actor's step only, the next actions of the critic's step drawn with
+the running ones), and its log-std is squashed into [-5, 2] (clamped to [-20, 2] there); the
+temperature starts at 0.1 and learns at 1e-4 (1.0 and 1e-3 there: `--sac.init-temperature 1
+--sac.alpha-lr 1e-3`) with the run's `adam_betas` (torch's there); weights start orthogonal; the
+run's seed steps come first (100 there); and the sizes are the run's (sb3-contrib's critics are
+1024x2, the paper's 2048x2), so that a step costs what the paper SAC's does here. After PEBBLE's
+critic reset the fresh critics' running statistics start from the replay's (`reset_critic`), which
+the reference, with no reset, has no counterpart for. `simba` follows SimBa (Lee et al., ICLR 2025)
 for the critics only: residual pre-LayerNorm blocks and a final LayerNorm, on observations
 standardised by running statistics (`obs_norm`); its actor stays the plain one.
 
@@ -53,6 +55,11 @@ slowly per step that it was slower to success in wall time too. It is there for 
 
 CriticKind = Literal["mlp", "layernorm", "simba", "crossq"]
 """The critics' network, and with it how they are trained (`CRITICS`)."""
+
+ActorNorm = Literal["none", "batch-renorm"]
+"""Normalisation inside the actor: none (the paper's), or CrossQ's batch renormalisation."""
+
+ACTOR_NORMS: tuple[ActorNorm, ...] = ("none", "batch-renorm")
 
 
 class SACSizes(NamedTuple):
@@ -111,6 +118,10 @@ class SACConfig:
     critics; current and next state-actions go through the critics as one batch, so both share its
     statistics). CrossQ's other settings are options of their own: `--sac.critic-lr 1e-3
     --sac.actor-lr 1e-3 --sac.adam-betas 0.5 0.999 --sac.policy-delay 3`."""
+    actor_norm: ActorNorm = "none"
+    """The actor's normalisation: `none` (the paper's plain MLP) or `batch-renorm` (sb3-contrib's
+    CrossQ actor: batch renormalisation before every layer, in training mode in the actor's step
+    only, so that acting, evaluation and the critic's next actions use its running statistics)."""
     obs_norm: bool = False
     """Standardise observations for actor and critics by running statistics of the batches trained
     on (SimBa's RSNorm)."""
@@ -129,6 +140,9 @@ class SACConfig:
             raise ValueError(f"unknown SAC profile {self.profile!r}: choose one of {', '.join(SAC_PROFILES)}")
         if self.critic not in CRITICS:
             raise ValueError(f"unknown critic {self.critic!r}: choose one of {', '.join(CRITICS)}")
+        if self.actor_norm not in ACTOR_NORMS:
+            choices = ", ".join(ACTOR_NORMS)
+            raise ValueError(f"unknown actor norm {self.actor_norm!r}: choose one of {choices}")
 
     @property
     def sizes(self) -> SACSizes:
@@ -227,13 +241,20 @@ WITHOUT_TARGET: frozenset[str] = frozenset({"crossq"})
 
 
 class Actor(nn.Module):
-    """Tanh-squashed diagonal Gaussian policy."""
+    """Tanh-squashed diagonal Gaussian policy, in eval mode but for `SAC.update_actor_and_alpha`'s
+    sample (only batch renormalisation, with `actor_norm`, tells the modes apart)."""
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig, generator: torch.Generator) -> None:
         super().__init__()
-        self.net = sac_mlp(1, obs_dim, 2 * act_dim, config, generator)
+        self.net: nn.Module
+        if config.actor_norm == "batch-renorm":
+            hidden, layers, _ = config.sizes
+            self.net = NormalisedMLP(1, obs_dim, hidden, 2 * act_dim, layers, generator, "batch-renorm")
+        else:
+            self.net = sac_mlp(1, obs_dim, 2 * act_dim, config, generator)
         self.log_std_min = config.log_std_min
         self.log_std_max = config.log_std_max
+        self.eval()
 
     def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Pre-squash mean and log std for a batch of observations."""
@@ -414,7 +435,9 @@ class SAC:
     def update_actor_and_alpha(self, batch: Batch) -> ActorStats:
         """One policy step on min-Q minus entropy, then one temperature step."""
         obs = self.normalise(batch.obs)
+        self.actor.train()  # an actor's batch renormalisation learns its statistics here only
         action, log_prob = self.actor.sample(obs, self.generator)
+        self.actor.eval()
         # The actor's gradient needs dQ/da only: freezing critic weights skips their gradients.
         self.critic.requires_grad_(False)
         q = self.critic(torch.cat([obs, action], -1)).amin(0).squeeze(-1)

@@ -16,7 +16,7 @@ from rune.config import ConfigError, TrainConfig, validate
 from rune.experiment import read_metrics
 from rune.nets import RunningNorm, StackedBatchRenorm
 from rune.rundir import RunDir
-from rune.sac import CRITICS, SAC, Batch, SACConfig
+from rune.sac import CRITICS, SAC, ActorNorm, Batch, SACConfig
 from rune.train import run_training
 from teachers import labeller_for
 
@@ -24,6 +24,8 @@ CROSSQ = SACConfig(
     critic="crossq", hidden=32, n_hidden_layers=2, batch_size=64, critic_lr=1e-3, actor_lr=1e-3,
     adam_betas=(0.5, 0.999), policy_delay=3,
 )  # fmt: skip
+CROSSQ_ACTOR = dataclasses.replace(CROSSQ, actor_norm="batch-renorm")
+"""CrossQ with sb3-contrib's actor too (`--sac.actor-norm batch-renorm`)."""
 KINDS = {
     "mlp": SACConfig(hidden=32, n_hidden_layers=2, batch_size=64),
     "layernorm": SACConfig(critic="layernorm", hidden=32, n_hidden_layers=2, batch_size=64),
@@ -74,13 +76,14 @@ def test_the_bonus_enters_every_kinds_target_scaled_by_beta(kind: str) -> None:
     assert abs((bonus - plain) - 1.0) < 1e-5
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", [*KINDS, "crossq-actor"])
 def test_each_kind_continues_identically_from_a_checkpoint(kind: str, tmp_path: Path) -> None:
-    agent = _agent(KINDS[kind])
+    config = {**KINDS, "crossq-actor": CROSSQ_ACTOR}[kind]
+    agent = _agent(config)
     for i in range(4):
         agent.update(_batch(i), beta=0.05)
     agent.save(tmp_path / "agent.pt")
-    restored = _agent(KINDS[kind], seed=99)
+    restored = _agent(config, seed=99)
     restored.load(tmp_path / "agent.pt")
     for i in (7, 8, 9):
         assert agent.update(_batch(i), beta=0.05) == restored.update(_batch(i), beta=0.05)
@@ -103,13 +106,57 @@ def test_crossq_has_no_target_and_takes_batch_statistics_of_both_halves_of_its_b
     assert not agent.critic.training  # the actor's step reads the running statistics
 
 
-def test_crossq_targets_the_online_critics_values_of_the_next_state_actions() -> None:
+def test_at_terminal_transitions_the_target_is_the_reward_alone() -> None:
     agent, batch = _agent(CROSSQ), dataclasses.replace(_batch(0), not_done=torch.zeros(64))
     stats = agent.update_critic(batch, beta=0.0)
-    # At terminal transitions the target is the reward alone.
     assert stats.target_mean == pytest.approx(float(batch.ext_reward.mean()), abs=1e-6)
-    bootstrapped = _agent(CROSSQ).update_critic(_batch(0), beta=0.0).target_mean
-    assert bootstrapped != pytest.approx(stats.target_mean)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "crossq", "crossq-actor"])
+def test_the_target_bootstraps_from_the_next_state_and_the_actors_next_action(kind: str) -> None:
+    # Recomputed here from the batch: r_ext + beta * r_int + gamma * (min Q(s', a') - alpha log pi(a'|s')),
+    # a' drawn by the actor for s', Q the target critics or, for CrossQ, the online ones in the
+    # joint pass. Fails if the target reads another state-action (measured: the current one, which
+    # still beats a random policy on reach).
+    config = {**KINDS, "crossq-actor": CROSSQ_ACTOR}[kind]
+    agent, twin, batch = _agent(config), _agent(config), _batch(0)
+    for i in range(3):  # away from the start, where both critics' values are near zero
+        agent.update(_batch(i + 1))
+        twin.update(_batch(i + 1))
+    stats = agent.update_critic(batch, beta=0.5)
+    with torch.no_grad():
+        next_act, next_log_prob = twin.actor.sample(batch.next_obs, twin.generator)
+        current = torch.cat([batch.obs, batch.act], -1)
+        following = torch.cat([batch.next_obs, next_act], -1)
+        if twin.critic_target is None:
+            twin.critic.train()
+            next_q = twin.critic(torch.cat([current, following]))[:, len(current) :].squeeze(-1)
+        else:
+            next_q = twin.critic_target(following).squeeze(-1)
+        soft_v = next_q.amin(0) - twin.alpha * next_log_prob
+        target = batch.ext_reward + 0.5 * batch.int_reward + config.gamma * soft_v
+    assert stats.target_mean == pytest.approx(float(target.mean()), rel=1e-5, abs=1e-6)
+
+
+def test_an_actors_batch_renorm_learns_its_statistics_in_the_actors_step_only() -> None:
+    # sb3-contrib's CrossQ: the actor's layers normalise by the batch in its own step, and by their
+    # running statistics when it acts and when it draws the next actions of the critic's step.
+    agent, batch = _agent(CROSSQ_ACTOR), _batch(0)
+    first = next(m for m in agent.actor.modules() if isinstance(m, StackedBatchRenorm))
+    agent.act(batch.obs)
+    agent.update_critic(batch, beta=0.0)
+    assert int(first.steps) == 0 and torch.equal(first.running_mean, torch.zeros_like(first.running_mean))
+    agent.update_actor_and_alpha(batch)
+    assert int(first.steps) == 1
+    torch.testing.assert_close(first.running_mean[0, 0], 0.01 * batch.obs.mean(0), atol=1e-6, rtol=1e-5)
+    assert not agent.actor.training
+    with torch.no_grad():  # acting reads the running statistics: not the batch's
+        agent.actor.train()
+        on_batch = torch.tanh(agent.actor.distribution(batch.obs)[0])
+        agent.actor.eval()
+    assert not torch.allclose(agent.act(batch.obs, deterministic=True), on_batch, atol=1e-3)
+    with pytest.raises(ValueError, match="unknown actor norm"):
+        SACConfig(actor_norm="layer")  # type: ignore[arg-type]
 
 
 def test_the_actor_steps_every_policy_delay_critic_steps() -> None:
@@ -212,11 +259,14 @@ LEARNS = TrainConfig(
 )  # fmt: skip
 
 
-def test_crossq_beats_a_random_policy_on_reach(tmp_path: Path) -> None:
-    # Measured on seeds 0-2 at 3000-4000 steps: 51-187 against a random policy's 67-72 (seed 1,
-    # here: 111). With the TD target taken at the current state-action instead of the next one,
-    # this run ends far below the random policy (measured: 25 against 67).
-    sac = dataclasses.replace(CROSSQ, hidden=64, batch_size=128)
+@pytest.mark.parametrize("actor_norm", ["none", "batch-renorm"])
+def test_crossq_beats_a_random_policy_on_reach(actor_norm: ActorNorm, tmp_path: Path) -> None:
+    # Measured on seeds 0-2 at 3000 steps against a random policy's 67-72: 51-187 (seed 1, here:
+    # 111), and 100-233 with the actor's batch renorm (seed 1: 233). Reach rewards each step for
+    # nearing the goal, so a learner that gets its target wrong can still beat a random policy
+    # here (a target at the current state-action, seed 1: 96 and 149); the target's own test above
+    # is the one that catches that.
+    sac = dataclasses.replace(CROSSQ, hidden=64, batch_size=128, actor_norm=actor_norm)
     config = dataclasses.replace(LEARNS, sac=sac, run_dir=tmp_path / "run", seed=1)
     run_training(config, labeller_for)
     learned = read_metrics(RunDir(tmp_path / "run").metrics)[metrics.EVAL_RETURN][config.steps]

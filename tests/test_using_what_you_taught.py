@@ -36,7 +36,7 @@ from rune.sac import SAC, SACConfig
 from rune.store import Store
 from rune.train import run_training
 from rune.trained import TrainedRunError, read_trained_run
-from rune.weights import WeightsFileError
+from rune.weights import METADATA_KEY, WeightsFileError
 from rune.wrappers import LearnedReward, SizeMismatchError
 from teachers import labeller_for
 
@@ -285,6 +285,38 @@ def test_an_exported_policy_acts_as_the_runs_agent(run_dir: Path, tmp_path: Path
     draws = sampled(obs)
     np.testing.assert_array_equal(draws, again(obs))
     assert np.abs(draws).max() <= 1 and not np.allclose(draws, expected)
+
+
+def test_an_actor_with_batch_renorm_exports_its_statistics_and_acts_as_the_runs(
+    run_dir: Path, tmp_path: Path
+) -> None:
+    sac = SACConfig(
+        critic="crossq", actor_norm="batch-renorm", hidden=32, batch_size=64, critic_lr=1e-3, actor_lr=1e-3,
+        adam_betas=(0.5, 0.999), policy_delay=3,
+    )  # fmt: skip
+    run = tmp_path / "run"
+    run_training(dataclasses.replace(TINY, sac=sac, run_dir=run), labeller_for)
+    agent = SAC(39, 4, sac, torch.device("cpu"), seed=0)
+    agent.load_state_dict(_checkpoint(run)["agent"])
+    info = export_policy(run, tmp_path / "policy.safetensors")
+    assert (info.actor_norm, info.hidden, info.n_hidden_layers) == ("batch-renorm", 32, 3)
+    with no_pickle():
+        policy = load_policy(tmp_path / "policy.safetensors")
+    obs = _observations(run)
+    np.testing.assert_array_equal(policy(obs), agent.act(torch.from_numpy(obs), deterministic=True).numpy())
+    record = _record(tmp_path / "policy.safetensors")
+    assert record["format_version"] == 2 and "running_mean" in record["model"]
+    # A plain actor's file stays at version 1, which rune before batch-renorm actors reads.
+    export_policy(run_dir, tmp_path / "plain.safetensors")
+    assert _record(tmp_path / "plain.safetensors")["format_version"] == 1
+
+
+def _record(path: Path) -> dict:
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as file:
+        record: dict = json.loads(file.metadata()[METADATA_KEY])
+    return record
 
 
 def test_policy_files_refuse_what_they_cannot_do(run_dir: Path, reward_file: Path, tmp_path: Path) -> None:
