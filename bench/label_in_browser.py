@@ -22,8 +22,9 @@ Reported per seed (the figures are declared here, before the runs):
 - the person's labelling minutes: the time with a pair on screen or being answered (each label's
   look and click), summed up to the last label; and the labelling span, from the first pair to
   the last label;
-- labels used; the trainer's env-step rate while the person labels; wall time from the command to
-  the end of the run;
+- labels used; the trainer's env-step rate while the person labels, and after the budget (from
+  the first evaluation with every label in to the run's end, evaluations left out); wall time
+  from the command to the end of the run;
 - the final success rate in the results protocol: the mean of the last 3 evaluations of 10
   deterministic episodes.
 
@@ -86,6 +87,8 @@ class SeedResult:
     labels: int
     steps_per_second: float
     """The trainer's env-step rate while the person labelled."""
+    steps_per_second_after: float
+    """Its rate from the first evaluation with the whole budget in to the end, evaluations left out."""
     wall_minutes: float
     """From the command to the run's end."""
     final_success: float
@@ -175,6 +178,7 @@ def run_seed(browser: Any, out: Path, seed: int, port: int, look: float, options
         span_minutes=((last_label or end) - (first_pair or end)) / 60,
         labels=sum(r[1] != "skip" for r in rows),
         steps_per_second=rate,
+        steps_per_second_after=_rate_after_budget(out / "metrics.csv", budget),
         wall_minutes=(end - start) / 60,
         final_success=float(np.mean([s for _, s in evaluations[-3:]])) if evaluations else float("nan"),
         evaluations=evaluations,
@@ -191,6 +195,22 @@ def _step_rate(store: Store, run_id: str, t0: float, t1: float) -> float:
     if len(inside) < 2:
         return float("nan")
     return (inside[-1][1] - inside[0][1]) / (inside[-1][0] - inside[0][0])
+
+
+def _rate_after_budget(path: Path, budget: int) -> float:
+    """Env steps per second of training from the first evaluation at which the run had `budget`
+    labels to its last, from the cumulative wall and evaluation seconds logged at each."""
+    logged: dict[str, dict[int, float]] = {}
+    with path.open() as f:
+        for r in csv.DictReader(f):
+            logged.setdefault(r["name"], {})[int(r["step"])] = float(r["value"])
+    seconds, evals = logged.get(metrics.SECONDS, {}), logged.get(metrics.EVAL_SECONDS, {})
+    spent = sorted(step for step, labels in logged.get(metrics.LABELS, {}).items() if labels >= budget)
+    if len(spent) < 2 or any(step not in seconds or step not in evals for step in (spent[0], spent[-1])):
+        return float("nan")
+    first, last = spent[0], spent[-1]
+    training = (seconds[last] - seconds[first]) - (evals[last] - evals[first])
+    return (last - first) / training if training > 0 else float("nan")
 
 
 def _evaluations(path: Path) -> list[tuple[int, float]]:
@@ -221,16 +241,17 @@ def summary(results: list[SeedResult], look: float, options: list[str]) -> str:
         f"`{' '.join(['rune serve', *options])}` labelled in Chromium by the oracle after {look:g} s a pair.",
         "",
         "| seed | URL to first pair (s) | no-pair share | no-pair share while due | labels"
-        " | labelling (min) | labelling span (min) | steps/s while labelling | wall time (min)"
-        " | final success (last 3 evals) | evaluations |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        " | labelling (min) | labelling span (min) | steps/s while labelling | steps/s after the budget"
+        " | wall time (min) | final success (last 3 evals) | evaluations |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
         evals = ", ".join(f"{s:.1f}" for _, s in r.evaluations)
         lines.append(
             f"| {r.seed} | {r.first_pair:.1f} | {100 * r.no_pair_share:.1f}%"
             f" | {100 * r.no_pair_share_due:.1f}% | {r.labels} | {r.labelling_minutes:.1f}"
-            f" | {r.span_minutes:.1f} | {r.steps_per_second:.1f} | {r.wall_minutes:.1f}"
+            f" | {r.span_minutes:.1f} | {r.steps_per_second:.1f} | {r.steps_per_second_after:.1f}"
+            f" | {r.wall_minutes:.1f}"
             f" | {r.final_success:.2f} | {evals} |"
         )
     columns = [
@@ -241,6 +262,7 @@ def summary(results: list[SeedResult], look: float, options: list[str]) -> str:
         mean_std([r.labelling_minutes for r in results]),
         mean_std([r.span_minutes for r in results]),
         mean_std([r.steps_per_second for r in results]),
+        mean_std([r.steps_per_second_after for r in results]),
         mean_std([r.wall_minutes for r in results]),
         mean_std([r.final_success for r in results]),
         "",
