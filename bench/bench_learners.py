@@ -33,9 +33,14 @@ from rune.sac import SAC, Batch, SACConfig
 from rune.train import run_training
 from teachers import labeller_for
 
+CROSSQ = apply_preset(TrainConfig(learner="crossq"))[0].sac
+
 ARMS = {
     "paper": SACConfig(),
-    "crossq": apply_preset(TrainConfig(learner="crossq"))[0].sac,
+    "crossq": CROSSQ,
+    "crossq-reference": dataclasses.replace(
+        CROSSQ, actor_norm="batch-renorm", init_temperature=1.0, alpha_lr=1e-3
+    ),
     "simba": SACConfig(critic="simba", obs_norm=True, hidden=128, n_hidden_layers=2, batch_size=256),
     "layernorm": SACConfig(critic="layernorm"),
     "cpu-utd2": SACConfig(profile="cpu", updates_per_step=2),
