@@ -10,9 +10,10 @@ A policy file (`rune.weights`) holds the SAC actor's layers, `net.weights.{i}` (
 has batch renormalisation, `--sac.actor-norm batch-renorm`, with each layer's input statistics
 and affine map in `net.norms.{i}.*`), and, where the run standardised observations
 (`--sac.obs-norm`), `obs_norm.mean` and `obs_norm.var`; its JSON record holds `PolicyFileInfo`'s
-fields and `model`, the maths in words. Actions are `tanh(mean)` (deterministic) or `tanh(mean + std * noise)`
-(sampled), with `mean, log_std` the two halves of the network's output and `log_std` squashed into
-`[log_std_min, log_std_max]` as in training, so the file acts exactly as the run's agent does.
+fields and `model`, the maths in words. Actions are `tanh(mean)` (deterministic) or
+`tanh(mean + std * noise)` (sampled), with `mean, log_std` the two halves of the network's output
+and `log_std` squashed into `[log_std_min, log_std_max]` as in training, so the file acts exactly
+as the run's agent does.
 """
 
 from __future__ import annotations
@@ -194,6 +195,9 @@ def _modules(info: PolicyFileInfo, tensors: dict[str, torch.Tensor]) -> tuple[Ac
     )
     actor = Actor(info.obs_dim, info.act_dim, config, torch.Generator().manual_seed(0))
     actor.load_state_dict({name: t for name, t in tensors.items() if name.startswith("net.")})
+    for layer in actor.modules():
+        if isinstance(layer, StackedBatchRenorm):
+            layer.eps = info.actor_norm_eps  # the file's, as its `model` text says
     if not info.obs_norm:
         return actor, None
     obs_norm = RunningNorm(info.obs_dim, eps=info.obs_norm_eps)
