@@ -41,6 +41,17 @@ ARMS = {
     "crossq-reference": dataclasses.replace(
         CROSSQ, actor_norm="batch-renorm", init_temperature=1.0, alpha_lr=1e-3
     ),
+    "crossq-sb3": dataclasses.replace(
+        CROSSQ,
+        actor_norm="batch-renorm",
+        init_temperature=1.0,
+        alpha_lr=1e-3,
+        log_std_bound="clip",
+        log_std_min=-20.0,
+        alpha_loss="log-alpha",
+        alpha_betas=(0.9, 0.999),
+        init="linear",
+    ),
     "simba": SACConfig(critic="simba", obs_norm=True, hidden=128, n_hidden_layers=2, batch_size=256),
     "layernorm": SACConfig(critic="layernorm"),
     "cpu-utd2": SACConfig(profile="cpu", updates_per_step=2),

@@ -218,6 +218,10 @@ class RunLoop(abc.ABC, Generic[AgentT]):
     def learned_from_session(self, first: bool) -> None:
         """What the agent does after a reward update (`first`: the one that ends pre-training)."""
 
+    def learner_metrics(self) -> dict[str, float]:
+        """The learner's own state worth logging at each evaluation (none unless a subclass says)."""
+        return {}
+
     # The loop.
 
     def run(self, progress_bar: bool, stop: StopSignal | None = None) -> None:
@@ -507,6 +511,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             metrics.SECONDS: p.seconds,
             metrics.EVAL_SECONDS: p.eval_seconds,
         }
+        values.update(self.learner_metrics())
         if self.coverage is not None and p.sessions_trained > 0:
             values[metrics.REWARD_EPIC] = epic_distance_to_true(
                 lambda o, a: self.ensemble.predict(o, a)[0], self.coverage

@@ -33,27 +33,43 @@ from rune.weights import WeightsFileError, check_suffix, known_fields, load_weig
 
 POLICY_FORMAT = "rune-policy"
 """The `format` of a policy file's record."""
-POLICY_FORMAT_VERSION = 2
+POLICY_FORMAT_VERSION = 3
 """Version of the policy file's layout; a loader refuses newer files. Version 2 added actors with
-batch renormalisation; a plain actor's file is still written as version 1, which older rune reads."""
+batch renormalisation, version 3 actors whose log std is clipped (`log_std_bound`). A file is
+written at the oldest version that describes it, so a plain actor's is still version 1, which older
+rune reads."""
 
-_ACTIONS = (
-    " mean, u = split(h, 2); log_std = log_std_min + (log_std_max - log_std_min) * (tanh(u) + 1) / 2;"
-    " action = tanh(mean) (deterministic) or tanh(mean + exp(log_std) * normal noise) (sampled)"
-)
-_OBSERVATIONS = "x = (obs - obs_norm.mean) / sqrt(obs_norm.var + obs_norm_eps) if obs_norm else obs;"
-MODEL_DESCRIPTIONS: dict[str, str] = {
-    "none": _OBSERVATIONS
-    + " h = relu(h @ net.weights.i[0] + net.biases.i[0]) for each hidden layer, the last layer without relu;"
-    + _ACTIONS,
-    "batch-renorm": _OBSERVATIONS
-    + " before each layer i, h = (h - net.norms.i.running_mean[0]) / sqrt(net.norms.i.running_var[0]"
-    + " + actor_norm_eps) * net.norms.i.scale[0] + net.norms.i.bias[0];"
-    + " then h = relu(h @ net.layers.weights.i[0] + net.layers.biases.i[0]), the last layer without relu;"
-    + _ACTIONS,
+_LAYERS: dict[str, str] = {
+    "none": " h = relu(h @ net.weights.i[0] + net.biases.i[0]) for each hidden layer, the last layer"
+    " without relu;",
+    "batch-renorm": " before each layer i, h = (h - net.norms.i.running_mean[0])"
+    " / sqrt(net.norms.i.running_var[0] + actor_norm_eps) * net.norms.i.scale[0] + net.norms.i.bias[0];"
+    " then h = relu(h @ net.layers.weights.i[0] + net.layers.biases.i[0]), the last layer without relu;",
 }
-"""The record's `model` entry for each `actor_norm`: how the tensors compute an action, for
-readers outside rune."""
+"""The hidden layers' part of the `model` text, for each `actor_norm`."""
+_LOG_STD: dict[str, str] = {
+    "tanh": " log_std = log_std_min + (log_std_max - log_std_min) * (tanh(u) + 1) / 2;",
+    "clip": " log_std = clip(u, log_std_min, log_std_max);",
+}
+"""The log std's part of the `model` text, for each `log_std_bound`."""
+
+
+def model_description(actor_norm: str, log_std_bound: str) -> str:
+    """The record's `model` entry: how the tensors compute an action, for readers outside rune."""
+    return (
+        "x = (obs - obs_norm.mean) / sqrt(obs_norm.var + obs_norm_eps) if obs_norm else obs;"
+        + _LAYERS[actor_norm]
+        + " mean, u = split(h, 2);"
+        + _LOG_STD[log_std_bound]
+        + " action = tanh(mean) (deterministic) or tanh(mean + exp(log_std) * normal noise) (sampled)"
+    )
+
+
+def _format_version(info: PolicyFileInfo) -> int:
+    """The oldest layout version that describes the file."""
+    if info.log_std_bound != "tanh":
+        return 3
+    return 1 if info.actor_norm == "none" else 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +96,8 @@ class PolicyFileInfo:
     """The actor's normalisation (`--sac.actor-norm`): `none`, or `batch-renorm`."""
     actor_norm_eps: float = 1e-3
     """With `batch-renorm`: added to each layer's running variance before its square root."""
+    log_std_bound: str = "tanh"
+    """How the log std is kept within its bounds (`--sac.log-std-bound`): `tanh`, or `clip`."""
     algorithm: str = "sac"
     """The RL algorithm that trained the actor."""
     task: str | None = None
@@ -192,6 +210,7 @@ def _modules(info: PolicyFileInfo, tensors: dict[str, torch.Tensor]) -> tuple[Ac
         log_std_min=info.log_std_min,
         log_std_max=info.log_std_max,
         actor_norm=info.actor_norm,  # type: ignore[arg-type]  # SACConfig refuses an unknown one
+        log_std_bound=info.log_std_bound,  # type: ignore[arg-type]  # as it does an unknown bound
     )
     actor = Actor(info.obs_dim, info.act_dim, config, torch.Generator().manual_seed(0))
     actor.load_state_dict({name: t for name, t in tensors.items() if name.startswith("net.")})
@@ -237,6 +256,7 @@ def policy_from_run(run: TrainedRun) -> tuple[dict[str, torch.Tensor], PolicyFil
         obs_norm_eps=RunningNorm(1).eps,
         actor_norm=sac.actor_norm,
         actor_norm_eps=StackedBatchRenorm(1, 1).eps,
+        log_std_bound=sac.log_std_bound,
         task=run.config.task,
         goals=run.config.goals,
         max_episode_steps=run.config.max_episode_steps,
@@ -265,9 +285,9 @@ def save_policy(path: Path, tensors: dict[str, torch.Tensor], info: PolicyFileIn
     check_suffix(Path(path), "policy")
     record = {
         "format": POLICY_FORMAT,
-        "format_version": 1 if info.actor_norm == "none" else POLICY_FORMAT_VERSION,
+        "format_version": _format_version(info),
         **dataclasses.asdict(info),
-        "model": MODEL_DESCRIPTIONS[info.actor_norm],
+        "model": model_description(info.actor_norm, info.log_std_bound),
     }
     save_weights(Path(path), tensors, record)
 

@@ -1,24 +1,34 @@
 """Soft actor-critic with twin critics evaluated as one stacked network.
 
 Actor and critics start as pytorch_sac's (the SAC of B-Pref and the RUNE paper): orthogonal
-weights of gain 1, zero biases.
+weights of gain 1, zero biases (`--sac.init linear`: torch's `nn.Linear` default instead).
 
 The critics come in kinds (`--sac.critic`, `CRITICS`). `crossq` follows sb3-contrib's CrossQ
 (Bhatt et al., ICLR 2024): batch renormalisation before every critic layer with its momentum 0.01,
 eps 1e-3, r/d clipping 3/5 and 100k warm-up calls, no target critics, current and next
 state-actions through the critics as one batch in training mode and the actor's step in eval mode.
-It differs where the rest of the learner is the paper SAC's: the actor stays a plain MLP unless
-`--sac.actor-norm batch-renorm` gives it sb3-contrib's batch renormalisation (before every layer,
-its statistics learnt in the actor's step only, the next actions of the critic's step drawn with
-the running ones), and its log-std is squashed into [-5, 2] (clamped to [-20, 2] there); the
-temperature starts at 0.1 and learns at 1e-4 (1.0 and 1e-3 there: `--sac.init-temperature 1
---sac.alpha-lr 1e-3`) with the run's `adam_betas` (torch's there); weights start orthogonal; the
-run's seed steps come first (100 there); and the sizes are the run's (sb3-contrib's critics are
-1024x2, the paper's 2048x2), so that a step costs what the paper SAC's does here. After PEBBLE's
-critic reset the fresh critics' running statistics start from the replay's (`reset_critic`), which
-the reference, with no reset, has no counterpart for. `simba` follows SimBa (Lee et al., ICLR 2025)
-for the critics only: residual pre-LayerNorm blocks and a final LayerNorm, on observations
-standardised by running statistics (`obs_norm`); its actor stays the plain one.
+By default the rest of the learner stays the paper SAC's, and each place where sb3-contrib's
+differs is an option of its own:
+
+- the actor is a plain MLP; `--sac.actor-norm batch-renorm` gives it sb3-contrib's batch
+  renormalisation (before every layer, its statistics learnt in the actor's step only, the next
+  actions of the critic's step drawn with the running ones);
+- its log-std is squashed into [-5, 2] by a tanh; sb3-contrib clips it to [-20, 2]
+  (`--sac.log-std-bound clip --sac.log-std-min -20`);
+- the temperature starts at 0.1 and learns at 1e-4 on pytorch_sac's loss `alpha * (...)` with the
+  run's `adam_betas`; sb3-contrib starts it at 1.0, learns at 1e-3 on `log_alpha * (...)` with
+  torch's betas (`--sac.init-temperature 1 --sac.alpha-lr 1e-3 --sac.alpha-loss log-alpha
+  --sac.alpha-betas 0.9 0.999`);
+- weights start orthogonal; sb3-contrib's as `nn.Linear`'s (`--sac.init linear`);
+- the run's seed steps come first (100 there), and the sizes are the run's (sb3-contrib's critics
+  are 1024x2, the paper's 2048x2), so that a step costs what the paper SAC's does here.
+
+After PEBBLE's critic reset the fresh critics' running statistics start from the replay's
+(`reset_critic`), which the reference, with no reset, has no counterpart for.
+
+`simba` follows SimBa (Lee et al., ICLR 2025) for the critics only: residual pre-LayerNorm blocks
+and a final LayerNorm, on observations standardised by running statistics (`obs_norm`); its actor
+stays the plain one.
 
 The maths is split the way the update is: `update_critic` and `update_actor_and_alpha` each take a
 batch and return a small stats record. The critic's target reward is `r_ext + beta * r_int`, so an
@@ -37,7 +47,7 @@ import torch
 from torch import nn
 
 from rune.files import atomic_write
-from rune.nets import NormalisedMLP, RunningNorm, StackedMLP, StackedSimba, set_batch_statistics
+from rune.nets import INITS, Init, NormalisedMLP, RunningNorm, StackedMLP, StackedSimba, set_batch_statistics
 
 LOG_NORMAL_AND_SQUASH = 0.5 * math.log(2 * math.pi) + 2 * math.log(2.0)
 """The constant part, per action dimension, of minus a squashed Gaussian's log-density."""
@@ -60,6 +70,19 @@ ActorNorm = Literal["none", "batch-renorm"]
 """Normalisation inside the actor: none (the paper's), or CrossQ's batch renormalisation."""
 
 ACTOR_NORMS: tuple[ActorNorm, ...] = ("none", "batch-renorm")
+
+LogStdBound = Literal["tanh", "clip"]
+"""How the actor keeps its log std within `[log_std_min, log_std_max]`: pytorch_sac's tanh, rescaled
+onto the range (the paper's), or a clip of the raw output (Stable-Baselines3's and sb3-contrib's,
+whose range is [-20, 2])."""
+
+LOG_STD_BOUNDS: tuple[LogStdBound, ...] = ("tanh", "clip")
+
+AlphaLoss = Literal["alpha", "log-alpha"]
+"""The temperature's loss: `alpha * (-log pi - target)`, pytorch_sac's, whose gradient in log alpha
+shrinks with alpha, or `log_alpha * (-log pi - target)`, Stable-Baselines3's, whose does not."""
+
+ALPHA_LOSSES: tuple[AlphaLoss, ...] = ("alpha", "log-alpha")
 
 
 class SACSizes(NamedTuple):
@@ -110,7 +133,19 @@ class SACConfig:
     log_std_max: float = 2.0
     """Upper bound of the actor's log standard deviation."""
     adam_betas: tuple[float, float] = (0.9, 0.999)
-    """Adam's (beta1, beta2) for all three optimisers."""
+    """Adam's (beta1, beta2) for actor and critics, and for the temperature unless `alpha_betas`."""
+    alpha_betas: tuple[float, float] | None = None
+    """Adam's (beta1, beta2) for the temperature (None: `adam_betas`; sb3-contrib's CrossQ keeps
+    torch's 0.9 and 0.999 there while its networks use 0.5 and 0.999)."""
+    alpha_loss: AlphaLoss = "alpha"
+    """The temperature's loss (`AlphaLoss`): `alpha` (pytorch_sac's) or `log-alpha` (SB3's)."""
+    log_std_bound: LogStdBound = "tanh"
+    """How the actor's log std is bounded (`LogStdBound`): `tanh` (pytorch_sac's) or `clip` (SB3's,
+    with `--sac.log-std-min -20`)."""
+    init: Init = "orthogonal"
+    """How the actor's and the `mlp`, `layernorm` and `crossq` critics' layers start: `orthogonal`
+    (pytorch_sac's: orthogonal weights of gain 1, zero biases) or `linear` (torch's `nn.Linear`
+    default, as Stable-Baselines3 and sb3-contrib start theirs). `simba` keeps its own."""
     critic: CriticKind = "mlp"
     """The twin critics: `mlp` (the paper's: plain MLPs with target critics), `layernorm` (LayerNorm
     after every hidden layer), `simba` (SimBa's residual blocks, `n_hidden_layers` of them, with
@@ -143,6 +178,20 @@ class SACConfig:
         if self.actor_norm not in ACTOR_NORMS:
             choices = ", ".join(ACTOR_NORMS)
             raise ValueError(f"unknown actor norm {self.actor_norm!r}: choose one of {choices}")
+        if self.log_std_bound not in LOG_STD_BOUNDS:
+            choices = ", ".join(LOG_STD_BOUNDS)
+            raise ValueError(f"unknown log-std bound {self.log_std_bound!r}: choose one of {choices}")
+        if self.alpha_loss not in ALPHA_LOSSES:
+            choices = ", ".join(ALPHA_LOSSES)
+            raise ValueError(f"unknown alpha loss {self.alpha_loss!r}: choose one of {choices}")
+        if self.init not in INITS:
+            raise ValueError(f"unknown init {self.init!r}: choose one of {', '.join(INITS)}")
+        if self.alpha_betas is not None:  # a run record's JSON gives a list
+            object.__setattr__(self, "alpha_betas", tuple(self.alpha_betas))
+        if self.log_std_min >= self.log_std_max:
+            raise ValueError(
+                f"--sac.log-std-min {self.log_std_min} must be below --sac.log-std-max {self.log_std_max}"
+            )
 
     @property
     def sizes(self) -> SACSizes:
@@ -201,11 +250,12 @@ def sac_mlp(
     generator: torch.Generator,
     low_precision: bool = False,
 ) -> StackedMLP:
-    """`n` stacked networks of the config's sizes, started as pytorch_sac's; with `low_precision`,
-    their hidden layers multiply in `config.hidden_dtype` (the critics do; the actor stays float32)."""
+    """`n` stacked networks of the config's sizes, started as `config.init` says; with
+    `low_precision`, their hidden layers multiply in `config.hidden_dtype` (the critics do; the actor
+    stays float32)."""
     hidden, layers, _ = config.sizes
     dtype = getattr(torch, config.hidden_dtype) if low_precision else torch.float32
-    return StackedMLP(n, in_dim, hidden, out_dim, layers, generator, init="orthogonal", hidden_dtype=dtype)
+    return StackedMLP(n, in_dim, hidden, out_dim, layers, generator, init=config.init, hidden_dtype=dtype)
 
 
 def _mlp_critic(in_dim: int, config: SACConfig, generator: torch.Generator) -> nn.Module:
@@ -215,7 +265,7 @@ def _mlp_critic(in_dim: int, config: SACConfig, generator: torch.Generator) -> n
 def _normalised_critic(norm: Literal["layer", "batch-renorm"]) -> CriticBuilder:
     def build(in_dim: int, config: SACConfig, generator: torch.Generator) -> nn.Module:
         hidden, layers, _ = config.sizes
-        return NormalisedMLP(2, in_dim, hidden, 1, layers, generator, norm)
+        return NormalisedMLP(2, in_dim, hidden, 1, layers, generator, norm, init=config.init)
 
     return build
 
@@ -249,16 +299,21 @@ class Actor(nn.Module):
         self.net: nn.Module
         if config.actor_norm == "batch-renorm":
             hidden, layers, _ = config.sizes
-            self.net = NormalisedMLP(1, obs_dim, hidden, 2 * act_dim, layers, generator, "batch-renorm")
+            self.net = NormalisedMLP(
+                1, obs_dim, hidden, 2 * act_dim, layers, generator, "batch-renorm", init=config.init
+            )
         else:
             self.net = sac_mlp(1, obs_dim, 2 * act_dim, config, generator)
         self.log_std_min = config.log_std_min
         self.log_std_max = config.log_std_max
+        self.log_std_bound = config.log_std_bound
         self.eval()
 
     def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Pre-squash mean and log std for a batch of observations."""
         mean, log_std = self.net(obs)[0].chunk(2, dim=-1)
+        if self.log_std_bound == "clip":
+            return mean, log_std.clamp(self.log_std_min, self.log_std_max)
         # Soft bounds keep gradients alive at the edges (as pytorch_sac does).
         log_std = torch.tanh(log_std)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1)
@@ -331,8 +386,10 @@ class SAC:
         self.target_entropy = -float(act_dim)
         self.actor_opt = self._adam(self.actor.parameters(), config.actor_lr)
         self.critic_opt = self._adam(self.critic.parameters(), config.critic_lr)
-        self.alpha_opt = self._adam([self.log_alpha], config.alpha_lr)
+        self.alpha_opt = self._adam([self.log_alpha], config.alpha_lr, config.alpha_betas)
         self.critic_updates = 0
+        self.last_actor_stats: ActorStats | None = None
+        """What the latest actor-and-temperature update measured (None before the first)."""
 
     def _new_critics(self, generator: torch.Generator) -> tuple[nn.Module, nn.Module | None]:
         """Fresh twin critics in eval mode (`update_critic` trains a batch-statistics layer in
@@ -346,10 +403,11 @@ class SAC:
         target.requires_grad_(False)
         return critic, target
 
-    def _adam(self, params: object, lr: float) -> torch.optim.Adam:
+    def _adam(self, params: object, lr: float, betas: tuple[float, float] | None = None) -> torch.optim.Adam:
         # The fused kernel does Adam's arithmetic in one pass per tensor instead of one per operation.
         fused = self.device.type in ("cpu", "cuda")
-        return torch.optim.Adam(params, lr=lr, betas=self.config.adam_betas, fused=fused)  # type: ignore[arg-type]
+        betas = self.config.adam_betas if betas is None else betas
+        return torch.optim.Adam(params, lr=lr, betas=betas, fused=fused)  # type: ignore[arg-type]
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -447,11 +505,14 @@ class SAC:
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
-        alpha_loss = (self.alpha * (-log_prob.detach() - self.target_entropy)).mean()
+        scale = self.log_alpha if self.config.alpha_loss == "log-alpha" else self.alpha
+        alpha_loss = (scale * (-log_prob.detach() - self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
         self.alpha_opt.step()
-        return ActorStats(actor_loss.item(), self.alpha.item(), -log_prob.detach().mean().item())
+        entropy = -log_prob.detach().mean().item()
+        self.last_actor_stats = ActorStats(actor_loss.item(), self.alpha.item(), entropy)
+        return self.last_actor_stats
 
     def update(self, batch: Batch, beta: float = 0.0) -> tuple[CriticStats, ActorStats | None]:
         """One full gradient step: critic, then (every `policy_delay` critic steps) actor and

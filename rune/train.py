@@ -26,6 +26,7 @@ from typing import Any, Protocol
 
 import torch
 
+from rune import metrics
 from rune.config import ConfigError, TrainConfig, one_line, validate
 from rune.families import check_task
 from rune.loop import (
@@ -63,6 +64,13 @@ class Trainer(RunLoop[SAC]):
     def make_agent(self, obs_dim: int, act_dim: int) -> SAC:
         """SAC of `--sac`."""
         return SAC(obs_dim, act_dim, self.config.sac, self.device, seed=self.config.seed)
+
+    def learner_metrics(self) -> dict[str, float]:
+        """The temperature, and the policy's entropy in its latest update (once there is one)."""
+        stats = self.agent.last_actor_stats
+        if stats is None:
+            return {}
+        return {metrics.SAC_ALPHA: stats.alpha, metrics.SAC_ENTROPY: stats.entropy}
 
     def advance(self) -> None:
         """One environment step, then one gradient step of the phase's kind."""

@@ -16,6 +16,8 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pytest
+import torch
 
 from rune import metrics
 from rune.config import TeacherConfig, TrainConfig
@@ -66,3 +68,8 @@ def test_a_short_oracle_run_learns_the_reward_and_a_better_than_random_policy(tm
     assert np.corrcoef(learned, true)[0, 1] > CORRELATION_BOUND
 
     assert logged[metrics.EVAL_RETURN][config.steps] > _random_policy_return(config, config.eval_episodes)
+
+    # The learner's temperature and entropy are logged beside each evaluation: the last, the run's own.
+    state = torch.load(RunDir(tmp_path / "run").checkpoint, map_location="cpu", weights_only=True)
+    assert logged[metrics.SAC_ALPHA][config.steps] == pytest.approx(state["agent"]["log_alpha"].exp().item())
+    assert np.isfinite(logged[metrics.SAC_ENTROPY][config.steps])

@@ -4,6 +4,7 @@ options kept, and the run's stored record of what it ran with."""
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,7 @@ from rune.config import TrainConfig
 from rune.experiment import ExperimentConfig, cell_config, grid
 from rune.presets import PAPER_SCRIPTS, PaperScript, apply_preset, paper_script
 from rune.rundir import config_from_record, new_run_record
+from rune.sac import SACConfig
 
 SCRIPTS = {
     "door_close/500": (
@@ -224,3 +226,12 @@ def test_a_grid_and_a_resumed_run_keep_the_learner_as_stored(tmp_path: Path) -> 
     assert stored.learner == "crossq" and stored.sac.critic == "crossq"
     resumed = dataclasses.replace(stored, resume=True)
     assert with_preset(resumed, TrainConfig()) == resumed
+
+
+def test_sb3s_learner_options_survive_the_run_record() -> None:
+    sac = SACConfig(
+        critic="crossq", log_std_bound="clip", log_std_min=-20.0, alpha_loss="log-alpha",
+        alpha_betas=(0.9, 0.999), init="linear",
+    )  # fmt: skip
+    config = TrainConfig(sac=sac)
+    assert config_from_record(json.loads(json.dumps(new_run_record(config)))).sac == sac

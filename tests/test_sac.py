@@ -118,6 +118,51 @@ def test_actor_and_critics_start_as_pytorch_sac_does_orthogonal_with_zero_biases
     torch.testing.assert_close(agent.critic.biases[0].detach(), torch.zeros_like(agent.critic.biases[0]))
 
 
+def test_sb3s_choices_start_layers_as_nn_linear_clip_the_log_std_and_keep_the_temperatures_gradient() -> None:
+    config = dataclasses.replace(
+        SMALL, init="linear", log_std_bound="clip", log_std_min=-20.0, alpha_loss="log-alpha",
+        alpha_betas=(0.9, 0.999), adam_betas=(0.5, 0.999),
+    )  # fmt: skip
+    agent = _agent(config=config)
+    # nn.Linear's default: weights and biases uniform within 1/sqrt(fan_in), biases not zero.
+    for weight, bias in zip(agent.actor.net.weights, agent.actor.net.biases, strict=True):
+        bound = 1 / weight.shape[1] ** 0.5
+        assert weight.abs().max() <= bound and bias.abs().max() <= bound and torch.count_nonzero(bias) > 0
+    # Clipped, not squashed: inside the bounds the raw output is the log std itself.
+    obs = torch.randn(256, 5) * 100
+    raw = agent.actor.net(obs)[0].chunk(2, dim=-1)[1]
+    _, log_std = agent.actor.distribution(obs)
+    torch.testing.assert_close(log_std, raw.clamp(-20.0, 2.0))
+    assert (raw > 2.0).any() and log_std.max() == 2.0
+    # Only the temperature's optimiser takes alpha_betas.
+    assert agent.alpha_opt.param_groups[0]["betas"] == (0.9, 0.999)
+    assert agent.actor_opt.param_groups[0]["betas"] == (0.5, 0.999)
+    # SB3's loss: d loss / d log alpha = mean(-log pi - target), whatever alpha is; pytorch_sac's
+    # scales it by alpha.
+    grads = {}
+    for loss in ("alpha", "log-alpha"):
+        for temperature in (1.0, 0.01):
+            one = _agent(config=dataclasses.replace(config, alpha_loss=loss, init_temperature=temperature))
+            stats = one.update_actor_and_alpha(_batch(0))
+            assert one.last_actor_stats == stats
+            grads[loss, temperature] = (one.log_alpha.grad.item(), stats.entropy)
+    for loss, scale in (("alpha", 0.01), ("log-alpha", 1.0)):
+        (big, entropy), (small, _) = grads[loss, 1.0], grads[loss, 0.01]
+        assert big == pytest.approx(entropy + 2.0, rel=1e-4)  # mean(-log pi) minus the target, -act_dim
+        assert small == pytest.approx(scale * big, rel=1e-4)
+
+
+def test_options_a_learner_cannot_use_are_refused_with_the_choices() -> None:
+    with pytest.raises(ValueError, match="unknown log-std bound 'soft': choose one of tanh, clip"):
+        SACConfig(log_std_bound="soft")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unknown alpha loss"):
+        SACConfig(alpha_loss="beta")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unknown init 'xavier'"):
+        SACConfig(init="xavier")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="must be below"):
+        SACConfig(log_std_min=2.0, log_std_max=2.0)
+
+
 def test_profiles_name_the_sizes_and_explicit_sizes_override_them() -> None:
     import tyro
 

@@ -27,7 +27,7 @@ from rune.config import TeacherConfig, TrainConfig
 from rune.dataset import export_dataset
 from rune.envs import MetaWorldEnv
 from rune.offline import export_reward, load_reward, read_reward
-from rune.policy import export_policy, load_policy, policy_of_run
+from rune.policy import export_policy, load_policy, policy_from_run, policy_of_run, save_policy
 from rune.render.clips import clip_format
 from rune.render.play import EVAL_SEED_OFFSET, EpisodeResult, caption, play_frames
 from rune.render.views import task_view
@@ -287,26 +287,34 @@ def test_an_exported_policy_acts_as_the_runs_agent(run_dir: Path, tmp_path: Path
     assert np.abs(draws).max() <= 1 and not np.allclose(draws, expected)
 
 
-def test_an_actor_with_batch_renorm_exports_its_statistics_and_acts_as_the_runs(
+def test_an_actor_with_batch_renorm_and_a_clipped_log_std_exports_both_and_acts_as_the_runs(
     run_dir: Path, tmp_path: Path
 ) -> None:
     sac = SACConfig(
         critic="crossq", actor_norm="batch-renorm", hidden=32, batch_size=64, critic_lr=1e-3, actor_lr=1e-3,
-        adam_betas=(0.5, 0.999), policy_delay=3,
+        adam_betas=(0.5, 0.999), policy_delay=3, log_std_bound="clip", log_std_min=-20.0, init="linear",
     )  # fmt: skip
     run = tmp_path / "run"
     run_training(dataclasses.replace(TINY, sac=sac, run_dir=run), labeller_for)
     agent = SAC(39, 4, sac, torch.device("cpu"), seed=0)
     agent.load_state_dict(_checkpoint(run)["agent"])
     info = export_policy(run, tmp_path / "policy.safetensors")
-    assert (info.actor_norm, info.hidden, info.n_hidden_layers) == ("batch-renorm", 32, 3)
+    sizes = (info.hidden, info.n_hidden_layers)
+    assert (info.actor_norm, info.log_std_bound, *sizes) == ("batch-renorm", "clip", 32, 3)
     with no_pickle():
         policy = load_policy(tmp_path / "policy.safetensors")
     obs = _observations(run)
     np.testing.assert_array_equal(policy(obs), agent.act(torch.from_numpy(obs), deterministic=True).numpy())
+    # A sampling user draws from the run's distribution: its log std clipped, not squashed.
+    x = torch.from_numpy(obs)
+    for mine, theirs in zip(policy.actor.distribution(x), agent.actor.distribution(x), strict=True):
+        torch.testing.assert_close(mine, theirs, rtol=0, atol=0)
     record = _record(tmp_path / "policy.safetensors")
-    assert record["format_version"] == 2 and "running_mean" in record["model"]
-    # A plain actor's file stays at version 1, which rune before batch-renorm actors reads.
+    assert record["format_version"] == 3 and "running_mean" in record["model"] and "clip(u" in record["model"]
+    # Each file is written at the oldest version that describes it, so older rune reads what it can.
+    tensors, _ = policy_from_run(read_trained_run(run))
+    save_policy(tmp_path / "squashed.safetensors", tensors, dataclasses.replace(info, log_std_bound="tanh"))
+    assert _record(tmp_path / "squashed.safetensors")["format_version"] == 2
     export_policy(run_dir, tmp_path / "plain.safetensors")
     assert _record(tmp_path / "plain.safetensors")["format_version"] == 1
 
