@@ -1,7 +1,7 @@
 """Issue 28's experiment: three simulated labellers share one run, one of them careless.
 
     .venv/bin/python bench/reliability_experiment.py --out experiments/reliability --seeds 0 1 2 \\
-      [--workers 2] [--summary-only] [--smoke]
+      [--workers 2] [--overlap 0.1] [--summary-only] [--smoke]
 
 door-close-v3 at `rune serve`'s default run, headless (`DEFAULT_RUN`: 200 labels over 30k
 environment steps on the continuous schedule, CrossQ as the learner), 10% of the pairs also asked
@@ -56,7 +56,9 @@ ARMS: dict[str, dict[str, object]] = {
     "model": {"crowd": CROWD, "reliability": "model"},
 }
 """The arms, as the options each sets on the base run."""
-CHECKS = {"overlap": 0.1, "repeat": 0.05}
+OVERLAP, REPEAT = 0.1, 0.05
+"""The declared shares of pairs asked again of another labeller and of the same one (`--overlap`
+changes the first, for the follow-up in the README)."""
 
 SMOKE = TrainConfig(
     task="reach-v3",
@@ -86,12 +88,15 @@ DEFAULT_RUN = dataclasses.replace(
 (two runs share the two cores), no evaluation clips kept for a page."""
 
 
-def arm_config(out: Path, arm: str, seeds: Sequence[int], workers: int, smoke: bool) -> ExperimentConfig:
+def arm_config(
+    out: Path, arm: str, seeds: Sequence[int], workers: int, smoke: bool, overlap: float = OVERLAP
+) -> ExperimentConfig:
     """The `rune experiment` grid of one arm."""
     run = SMOKE if smoke else DEFAULT_RUN
     defaults = TrainConfig()
     # The grid sets the task and the budget of each cell; the base keeps the defaults of those.
-    base = dataclasses.replace(run, task=defaults.task, feedback=defaults.feedback, **CHECKS, **ARMS[arm])  # type: ignore[arg-type]
+    checks = {"overlap": overlap, "repeat": REPEAT}
+    base = dataclasses.replace(run, task=defaults.task, feedback=defaults.feedback, **checks, **ARMS[arm])  # type: ignore[arg-type]
     return ExperimentConfig(
         out=out / arm,
         tasks=(run.task,),
@@ -116,7 +121,7 @@ def _labellers(run_dir: Path) -> list[LabellerReliability | None] | None:
     return [estimate.get(name) for name in TRUE_EPS]
 
 
-def summary(out: Path, seeds: Sequence[int], smoke: bool) -> str:
+def summary(out: Path, seeds: Sequence[int], smoke: bool, overlap: float = OVERLAP) -> str:
     """The results table and the declared statistic's verdicts, as markdown."""
     rows = ["| arm | seed | final success | final return | " + " | ".join(TRUE_EPS) + " |"]
     rows.append("|" + "---|" * (4 + len(TRUE_EPS)))
@@ -124,7 +129,7 @@ def summary(out: Path, seeds: Sequence[int], smoke: bool) -> str:
     singled_out: list[bool] = []
     covered: list[bool] = []
     for arm in ARMS:
-        config = arm_config(out, arm, seeds, 1, smoke)
+        config = arm_config(out, arm, seeds, 1, smoke, overlap)
         for cell in grid(config):
             run_dir = cell.run_dir(config.out)
             final = FinalResult.of(read_metrics(run_dir / METRICS_CSV))
@@ -179,18 +184,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--arms", nargs="+", choices=list(ARMS), default=list(ARMS), help="the arms to train (default: all)"
     )
+    parser.add_argument("--overlap", type=float, default=OVERLAP, help="share of pairs also asked of another")
     parser.add_argument("--summary-only", action="store_true", help="train nothing, summarise")
     parser.add_argument("--smoke", action="store_true", help="a tiny run per arm, to check the pipeline")
     args = parser.parse_args(argv)
     if not args.summary_only:
         for arm in args.arms:
             code = experiment_main(
-                arm_config(args.out, arm, args.seeds, args.workers, args.smoke), labeller_for
+                arm_config(args.out, arm, args.seeds, args.workers, args.smoke, args.overlap), labeller_for
             )
             if code != 0:
                 print(f"reliability experiment: arm {arm} failed (exit {code})", file=sys.stderr)
                 return code
-    text = summary(args.out, args.seeds, args.smoke)
+    text = summary(args.out, args.seeds, args.smoke, args.overlap)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.md").write_text(text + "\n")
     print(text)
