@@ -524,8 +524,21 @@ def startup_lines(app: App) -> list[str]:
     ]
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""Ctrl-C, and a service manager's or `kill`'s stop."""
+
+
 def _interrupt(signum: int, frame: object) -> None:
+    """The first stop signal stops the app; any later one while it stops only says so (a second
+    Ctrl-C; GNU timeout signals the process and then its whole group), so that nothing cuts short
+    the stop that returns leases, stops the trainer and releases the run's lock."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, _already_stopping)
     raise KeyboardInterrupt
+
+
+def _already_stopping(signum: int, frame: object) -> None:
+    print("rune serve: already stopping (returning leases, saving the trainer's checkpoint)", file=sys.stderr)
 
 
 def claim_run(run_dir: Path) -> RunLock:
@@ -580,7 +593,7 @@ def serve_main(config: ServeConfig) -> int:
         print(f"rune serve: {error}", file=sys.stderr)
         return 2
     # SIGTERM (a service manager, `kill`) stops the app as Ctrl-C does: the trainer child with it.
-    signal.signal(signal.SIGTERM, _interrupt)
+    handlers = {sig: signal.signal(sig, _interrupt) for sig in STOP_SIGNALS}
     app = App(config, functools.partial(SpawnedTrainer, debug=config.debug), lock=lock)
     try:
         app.start()
@@ -598,5 +611,11 @@ def serve_main(config: ServeConfig) -> int:
         print(f"rune serve: {error}", file=sys.stderr)
         return 1
     finally:
-        app.stop()
+        for sig in STOP_SIGNALS:  # however it stops, nothing cuts the stop short
+            signal.signal(sig, _already_stopping)
+        try:
+            app.stop()
+        finally:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
     return 0

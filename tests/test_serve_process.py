@@ -92,17 +92,28 @@ def _serve_until_training(run_dir: Path) -> tuple[subprocess.Popen[str], int]:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
-def test_the_trainer_child_ends_with_its_server(tmp_path: Path, how: signal.Signals) -> None:
+@pytest.mark.parametrize("how", ["sigterm", "sigterm-twice", "sigkill"])
+def test_the_trainer_child_ends_with_its_server(tmp_path: Path, how: str) -> None:
     run_dir = tmp_path / "run"
     server, trainer = _serve_until_training(run_dir)
     try:
-        os.kill(server.pid, how)
+        os.kill(server.pid, signal.SIGKILL if how == "sigkill" else signal.SIGTERM)
+        said = ""
+        if how == "sigterm-twice":
+            # A second signal while it stops (a second Ctrl-C; GNU timeout signals the process and
+            # then its whole group) must not cut the stop short with a traceback.
+            assert server.stderr is not None
+            while "stopping" not in said:
+                said += server.stderr.readline()
+            os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=60)
         assert _wait_for(lambda: not _alive(trainer), 30), f"trainer {trainer} outlived its server"
-        if how == signal.SIGTERM:
-            assert server.returncode == 0
-            assert server.stderr is not None and "Traceback" not in server.stderr.read()
+        if how != "sigkill":
+            assert server.stderr is not None
+            said += server.stderr.read()
+            assert server.returncode == 0, said
+            assert "Traceback" not in said
+            assert ("already stopping" in said) == (how == "sigterm-twice")
         # Nobody trains the run any more: the lock frees once the last of the trainer's threads has
         # exited, a moment after its main thread shows as a zombie.
         assert _wait_for(lambda: _free(run_dir), 30)
