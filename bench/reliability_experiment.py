@@ -121,6 +121,17 @@ def _labellers(run_dir: Path) -> list[LabellerReliability | None] | None:
     return [estimate.get(name) for name in TRUE_EPS]
 
 
+def judge(entries: Sequence[LabellerReliability | None]) -> tuple[bool, bool] | None:
+    """The declared test on one run's estimates of `TRUE_EPS`' labellers, in its order: whether the
+    careless labeller's interval lies wholly above both oracles' (singled out), and whether it covers
+    their true eps; None where a labeller has no estimate."""
+    oracle1, oracle2, careless = entries
+    if oracle1 is None or oracle2 is None or careless is None:
+        return None
+    singled_out = careless.eps_low > max(oracle1.eps_high, oracle2.eps_high)
+    return singled_out, careless.eps_low <= TRUE_EPS["mistake-3"] <= careless.eps_high
+
+
 def summary(out: Path, seeds: Sequence[int], smoke: bool, overlap: float = OVERLAP) -> str:
     """The results table and the declared statistic's verdicts, as markdown."""
     rows = ["| arm | seed | final success | final return | " + " | ".join(TRUE_EPS) + " |"]
@@ -135,11 +146,10 @@ def summary(out: Path, seeds: Sequence[int], smoke: bool, overlap: float = OVERL
             final = FinalResult.of(read_metrics(run_dir / METRICS_CSV))
             entries = _labellers(run_dir) if arm != "careful" else None
             estimates = ["—"] * len(TRUE_EPS) if entries is None else [_interval(e) for e in entries]
-            if final is not None and entries is not None:
-                oracle1, oracle2, careless = entries
-                if oracle1 is not None and oracle2 is not None and careless is not None:
-                    singled_out.append(careless.eps_low > max(oracle1.eps_high, oracle2.eps_high))
-                    covered.append(careless.eps_low <= TRUE_EPS["mistake-3"] <= careless.eps_high)
+            verdict = None if final is None or entries is None else judge(entries)
+            if verdict is not None:
+                singled_out.append(verdict[0])
+                covered.append(verdict[1])
             if final is not None:
                 success.setdefault(arm, []).append(final.success)
             cells = ["—", "—"] if final is None else [f"{final.success:.2f}", f"{final.ret:.0f}"]

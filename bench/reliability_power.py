@@ -18,36 +18,29 @@ careful labellers' (singled out, the experiment's declared test) and covers 0.4.
 from __future__ import annotations
 
 import argparse
-import sqlite3
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from reliability_experiment import TRUE_EPS, judge
 
 from rune.reliability import MODEL_MARGIN, estimate
+from rune.store import Store
 from teachers.simulated_crowd import simulate
-
-CROWD = {"oracle-1": 0.0, "oracle-2": 0.0, "mistake-3": 0.4}
-"""The experiment's labellers and their true error rates."""
-
-MODEL_QUERY = """
-select q.mean_pref, s0.true_return, s1.true_return
-from queries q
-join segments s0 on s0.id = q.segment0_id
-join segments s1 on s1.id = q.segment1_id
-where q.copy_of is null and q.mean_pref is not null
-  and q.id in (select query_id from labels where undone_at is null)
-"""
-"""Each labelled pair first asked: the model's P[right better] when it was asked, and the truth."""
 
 
 def measure_model(out: Path) -> tuple[float, float, int]:
     """(share of pairs the model was confident on, its error rate there, pairs read) over `out`'s stores."""
     confident = wrong = total = 0
     for path in sorted(out.glob("*/*/*/store.sqlite")):
-        with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
-            for pref, r0, r1 in db.execute(MODEL_QUERY):
-                if pref != pref or r0 == r1:  # NaN: asked before any model; a tie has no truth
+        with Store.open(path.parent, create=False) as store:
+            for item in store.labelled_queries(store.runs()[0].id):  # each pair as first asked
+                pref = item.query.mean_pref
+                r0, r1 = (
+                    store.get_segment(i).true_return for i in (item.query.segment0_id, item.query.segment1_id)
+                )
+                if math.isnan(pref) or r0 == r1:  # asked before any model; a tie has no truth
                     continue
                 total += 1
                 if abs(pref - 0.5) >= MODEL_MARGIN:
@@ -65,15 +58,12 @@ def power(
     singled = covered = 0
     for seed in range(runs):
         rng = np.random.default_rng(seed)
-        records = simulate(CROWD, pairs, rng, overlap, repeat, gold, model_eps, model_confident)
+        records = simulate(TRUE_EPS, pairs, rng, overlap, repeat, gold, model_eps, model_confident)
         result = estimate(records, np.random.default_rng(seed))
-        entries = {name: result.get(name) for name in CROWD}
-        careless = entries["mistake-3"]
-        careful = [e for name, e in entries.items() if name != "mistake-3"]
-        if careless is None or None in careful:
-            continue
-        singled += careless.eps_low > max(e.eps_high for e in careful if e is not None)
-        covered += careless.eps_low <= CROWD["mistake-3"] <= careless.eps_high
+        verdict = judge([result.get(name) for name in TRUE_EPS])
+        if verdict is not None:
+            singled += verdict[0]
+            covered += verdict[1]
     return singled / runs, covered / runs
 
 
