@@ -16,7 +16,7 @@ from rune.config import ConfigError, TrainConfig, validate
 from rune.experiment import read_metrics
 from rune.nets import RunningNorm, StackedBatchRenorm
 from rune.rundir import RunDir
-from rune.sac import CRITICS, SAC, ActorNorm, Batch, SACConfig
+from rune.sac import CRITICS, SAC, Batch, SACConfig
 from rune.train import run_training
 from teachers import labeller_for
 
@@ -259,14 +259,26 @@ LEARNS = TrainConfig(
 )  # fmt: skip
 
 
-@pytest.mark.parametrize("actor_norm", ["none", "batch-renorm"])
-def test_crossq_beats_a_random_policy_on_reach(actor_norm: ActorNorm, tmp_path: Path) -> None:
+SB3_CHOICES = {
+    "actor_norm": "batch-renorm", "init_temperature": 1.0, "alpha_lr": 1e-3, "log_std_bound": "clip",
+    "log_std_min": -20.0, "alpha_loss": "log-alpha", "alpha_betas": (0.9, 0.999), "init": "linear",
+}  # fmt: skip
+"""sb3-contrib's CrossQ choices beyond `--learner crossq` (the `crossq-sb3` arm of BENCHMARKS.md)."""
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{"actor_norm": "none"}, {"actor_norm": "batch-renorm"}, SB3_CHOICES],
+    ids=["none", "batch-renorm", "sb3"],
+)
+def test_crossq_beats_a_random_policy_on_reach(options: dict[str, object], tmp_path: Path) -> None:
     # Measured on seeds 0-2 at 3000 steps against a random policy's 67-72: 51-187 (seed 1, here:
-    # 111), and 100-233 with the actor's batch renorm (seed 1: 233). Reach rewards each step for
+    # 111), and 100-233 with the actor's batch renorm (seed 1: 233); with all of sb3-contrib's
+    # choices, seed 1: 139. Reach rewards each step for
     # nearing the goal, so a learner that gets its target wrong can still beat a random policy
     # here (a target at the current state-action, seed 1: 96 and 149); the target's own test above
     # is the one that catches that.
-    sac = dataclasses.replace(CROSSQ, hidden=64, batch_size=128, actor_norm=actor_norm)
+    sac = dataclasses.replace(CROSSQ, hidden=64, batch_size=128, **options)  # type: ignore[arg-type]
     config = dataclasses.replace(LEARNS, sac=sac, run_dir=tmp_path / "run", seed=1)
     run_training(config, labeller_for)
     learned = read_metrics(RunDir(tmp_path / "run").metrics)[metrics.EVAL_RETURN][config.steps]
