@@ -28,9 +28,10 @@ Preset = Literal["none", "paper"]
 """`none`: the options as given; `paper`: the RUNE paper's scripts' settings for the task and label
 budget (`rune.presets` has the table)."""
 
-Learner = Literal["paper", "crossq"]
+Learner = Literal["paper", "crossq", "crossq-sb3"]
 """Named settings of the SAC learner (`rune.presets.LEARNERS`): `paper`, the RUNE paper's SAC;
-`crossq`, CrossQ's critics and optimiser settings."""
+`crossq`, CrossQ's critics and optimiser settings; `crossq-sb3`, those and sb3-contrib's actor and
+temperature."""
 
 PPO_METHODS: tuple[Method, ...] = ("rune", "pebble")
 """Methods PrefPPO supports (the paper compares PrefPPO with and without RUNE)."""
@@ -120,11 +121,12 @@ class TrainConfig:
     `--rho` and `--schedule sessions`, except those given other values here; tasks the paper did not
     run keep the defaults."""
     learner: Learner = "paper"
-    """Named `--sac.*` settings: `paper` (the paper's SAC, the options as given) or `crossq`
+    """Named `--sac.*` settings: `paper` (the paper's SAC, the options as given), `crossq`
     (CrossQ, Bhatt et al. 2024: batch-renormalised critics without target critics, batch 256,
     learning rates 1e-3, Adam betas (0.5, 0.999), the actor stepped every third critic step; the
-    learner study in BENCHMARKS.md); a `--sac.*` option given a value other than its default keeps
-    it."""
+    learner study in BENCHMARKS.md), or `crossq-sb3` (that, with sb3-contrib's batch-renormalised
+    actor, its temperature's start, learning rate, betas and loss, its log-std clip and `nn.Linear`
+    initialisation); a `--sac.*` option given a value other than its default keeps it."""
     steps: int = 500_000
     """Environment steps in all, seed and pre-training steps included."""
     seed: int = 0

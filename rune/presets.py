@@ -7,7 +7,8 @@ size and interval, pre-training steps and the bonus's decay rate, on the paper's
 its default keeps that value (a note says where it differs from the script). Tasks the paper did
 not run keep the defaults, and a note says so.
 
-`--learner crossq` sets the `--sac.*` options of CrossQ (`LEARNERS`) by the same rule.
+`--learner crossq` and `--learner crossq-sb3` set the `--sac.*` options of CrossQ (`LEARNERS`) by
+the same rule.
 """
 
 from __future__ import annotations
@@ -152,11 +153,30 @@ LEARNERS: dict[Learner, dict[str, object]] = {
         "sac.adam_betas": (0.5, 0.999),
         "sac.policy_delay": 3,
     },
+    "crossq-sb3": {
+        "sac.critic": "crossq",
+        "sac.batch_size": 256,
+        "sac.critic_lr": 1e-3,
+        "sac.actor_lr": 1e-3,
+        "sac.adam_betas": (0.5, 0.999),
+        "sac.policy_delay": 3,
+        "sac.actor_norm": "batch-renorm",
+        "sac.init_temperature": 1.0,
+        "sac.alpha_lr": 1e-3,
+        "sac.alpha_betas": (0.9, 0.999),
+        "sac.alpha_loss": "log-alpha",
+        "sac.log_std_bound": "clip",
+        "sac.log_std_min": -20.0,
+        "sac.init": "linear",
+    },
 }
 """Each learner's `--sac.*` settings. `crossq` is sb3-contrib's CrossQ (Bhatt et al. 2024) at its
 learning rates, Adam betas and policy delay, with the paper SAC's 256x3 critics (the paper's are 2048
 units wide and sb3-contrib's 1024), where each of its steps costs about what the paper SAC's does on
-a CPU."""
+a CPU. `crossq-sb3` is sb3-contrib's CrossQ in every choice but the critic's sizes and the random
+steps before learning (the run's own): `crossq` with its batch-renormalised actor, its temperature
+(starting at 1, learning rate 1e-3, Adam betas (0.9, 0.999), the loss on the log temperature), its
+log std clipped to [-20, 2] and `nn.Linear`'s initialisation."""
 
 
 def apply_preset(config: TrainConfig, defaults: TrainConfig | None = None) -> tuple[TrainConfig, list[str]]:

@@ -212,6 +212,28 @@ def test_the_crossq_learner_is_the_studys_crossq_arm_by_one_name(capsys: pytest.
         tyro.cli(TrainConfig, args=["--learner", "crossx"])
 
 
+CROSSQ_SB3_STUDY_OPTIONS = [
+    "--learner", "crossq", "--sac.actor-norm", "batch-renorm", "--sac.init-temperature", "1",
+    "--sac.alpha-lr", "1e-3", "--sac.log-std-bound", "clip", "--sac.log-std-min", "-20",
+    "--sac.alpha-loss", "log-alpha", "--sac.alpha-betas", "0.9", "0.999", "--sac.init", "linear",
+]  # fmt: skip
+"""The crossq-sb3 arm of the learner study's follow-up (experiments/learners/README.md), as run."""
+
+
+def test_the_crossq_sb3_learner_is_the_followups_arm_by_one_name(capsys: pytest.CaptureFixture[str]) -> None:
+    named = with_preset(tyro.cli(TrainConfig, args=["--learner", "crossq-sb3"]), TrainConfig())
+    spelled = with_preset(tyro.cli(TrainConfig, args=CROSSQ_SB3_STUDY_OPTIONS), TrainConfig())
+    assert named.sac == spelled.sac and named.learner == "crossq-sb3"
+    assert capsys.readouterr().err == ""
+    # Beyond `crossq`'s settings, it sets sb3-contrib's actor and temperature, and nothing else.
+    crossq = with_preset(TrainConfig(learner="crossq"), TrainConfig()).sac
+    differ = {f.name for f in dataclasses.fields(crossq) if getattr(crossq, f.name) != getattr(named.sac, f.name)}
+    assert differ == {
+        "actor_norm", "init_temperature", "alpha_lr", "alpha_betas", "alpha_loss", "log_std_bound",
+        "log_std_min", "init",
+    }  # fmt: skip
+
+
 def test_a_grid_and_a_resumed_run_keep_the_learner_as_stored(tmp_path: Path) -> None:
     config = ExperimentConfig(
         out=tmp_path,
