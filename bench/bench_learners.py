@@ -41,17 +41,7 @@ ARMS = {
     "crossq-reference": dataclasses.replace(
         CROSSQ, actor_norm="batch-renorm", init_temperature=1.0, alpha_lr=1e-3
     ),
-    "crossq-sb3": dataclasses.replace(
-        CROSSQ,
-        actor_norm="batch-renorm",
-        init_temperature=1.0,
-        alpha_lr=1e-3,
-        log_std_bound="clip",
-        log_std_min=-20.0,
-        alpha_loss="log-alpha",
-        alpha_betas=(0.9, 0.999),
-        init="linear",
-    ),
+    "crossq-sb3": apply_preset(TrainConfig(learner="crossq-sb3"))[0].sac,
     "simba": SACConfig(critic="simba", obs_norm=True, hidden=128, n_hidden_layers=2, batch_size=256),
     "layernorm": SACConfig(critic="layernorm"),
     "cpu-utd2": SACConfig(profile="cpu", updates_per_step=2),
@@ -104,12 +94,12 @@ def loop_ms(config: SACConfig, steps: int, threads: int) -> float:
         return (time.perf_counter() - start - fixed) / steps * 1e3
 
 
-def peer_loop_ms(algo: str, steps: int) -> float:
-    """Milliseconds per step of a peer's `learn` on door-close-v3 after its first 1000 steps."""
-    from learner_peers import MetaWorldGym, make_model
+def peer_loop_ms(algo: str, steps: int, warmup: int = 1000) -> float:
+    """Milliseconds per step of a peer's `learn` on door-close-v3 after its first `warmup` steps."""
+    from learner_peers import TaskGym, make_model
 
-    model = make_model(algo, MetaWorldGym("door-close-v3", 0), 0)
-    model.learn(total_timesteps=1000)
+    model = make_model(algo, TaskGym("door-close-v3", 0, 500), 0)
+    model.learn(total_timesteps=warmup)
     start = time.perf_counter()
     model.learn(total_timesteps=steps, reset_num_timesteps=False)
     return (time.perf_counter() - start) / steps * 1e3

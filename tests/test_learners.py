@@ -15,6 +15,7 @@ from rune import metrics
 from rune.config import ConfigError, TrainConfig, validate
 from rune.experiment import read_metrics
 from rune.nets import RunningNorm, StackedBatchRenorm
+from rune.presets import LEARNERS
 from rune.rundir import RunDir
 from rune.sac import CRITICS, SAC, Batch, SACConfig
 from rune.train import run_training
@@ -197,16 +198,22 @@ def test_running_norm_merges_batches_exactly() -> None:
 
 
 def test_pebbles_critic_reset_also_resets_batch_statistics_and_keeps_observation_ones() -> None:
-    config = dataclasses.replace(CROSSQ, obs_norm=True)
+    # With sb3-contrib's batch-renormalised actor: the actor's own statistics are the actor's, and
+    # PEBBLE resets the critics alone.
+    config = dataclasses.replace(CROSSQ_ACTOR, obs_norm=True)
     agent = _agent(config)
-    for i in range(3):
+    for i in range(4):
         agent.update(_batch(i))
-    actor, obs_mean = _parameters(agent.actor), agent.obs_norm.mean.clone()  # type: ignore[union-attr]
+    actor = {name: value.clone() for name, value in agent.actor.state_dict().items()}
+    obs_mean, log_alpha = agent.obs_norm.mean.clone(), agent.log_alpha.detach().clone()  # type: ignore[union-attr]
+    actor_norms = [m for m in agent.actor.modules() if isinstance(m, StackedBatchRenorm)]
+    assert actor_norms and all(int(layer.steps) > 0 for layer in actor_norms)
     agent.reset_critic()
     for layer in (m for m in agent.critic.modules() if isinstance(m, StackedBatchRenorm)):
         assert int(layer.steps) == 0 and torch.equal(layer.running_mean, torch.zeros_like(layer.running_mean))
-    assert all(torch.equal(a, b) for a, b in zip(actor, agent.actor.parameters(), strict=True))
+    assert all(torch.equal(actor[name], value) for name, value in agent.actor.state_dict().items())
     assert torch.equal(agent.obs_norm.mean, obs_mean)  # type: ignore[union-attr]
+    assert torch.equal(agent.log_alpha.detach(), log_alpha)
 
 
 def test_a_reset_from_a_batch_starts_the_critics_statistics_at_the_replays() -> None:
@@ -260,10 +267,11 @@ LEARNS = TrainConfig(
 
 
 SB3_CHOICES = {
-    "actor_norm": "batch-renorm", "init_temperature": 1.0, "alpha_lr": 1e-3, "log_std_bound": "clip",
-    "log_std_min": -20.0, "alpha_loss": "log-alpha", "alpha_betas": (0.9, 0.999), "init": "linear",
-}  # fmt: skip
-"""sb3-contrib's CrossQ choices beyond `--learner crossq` (the `crossq-sb3` arm of BENCHMARKS.md)."""
+    name.removeprefix("sac."): value
+    for name, value in LEARNERS["crossq-sb3"].items()
+    if name not in LEARNERS["crossq"]
+}
+"""sb3-contrib's CrossQ choices beyond `--learner crossq`: what `--learner crossq-sb3` adds."""
 
 
 @pytest.mark.parametrize(
@@ -285,12 +293,14 @@ def test_crossq_beats_a_random_policy_on_reach(options: dict[str, object], tmp_p
     assert learned > 1.3 * _random_policy_return(config, config.eval_episodes)
 
 
-def test_pebble_and_rune_run_unchanged_with_crossq(tmp_path: Path) -> None:
+@pytest.mark.parametrize("options", [{}, SB3_CHOICES], ids=["crossq", "crossq-sb3"])
+def test_pebble_and_rune_run_unchanged_with_crossq(options: dict[str, object], tmp_path: Path) -> None:
+    sac = dataclasses.replace(CROSSQ, updates_per_step=2, **options)  # type: ignore[arg-type]
     config = TrainConfig(
         task="reach-v3", goals="mt1", method="rune", feedback=20, steps=700, seed_steps=200, unsup_steps=200,
         session_interval=200, session_size=10, segment_length=10, max_episode_steps=50, eval_every=700,
         eval_episodes=1, checkpoint_every=100_000, ensemble_size=2, epic_samples=0, progress=False, threads=1,
-        reset_updates=5, sac=dataclasses.replace(CROSSQ, updates_per_step=2), run_dir=tmp_path / "run",
+        reset_updates=5, sac=sac, run_dir=tmp_path / "run",
     )  # fmt: skip
     run_training(config, labeller_for)
     logged = read_metrics(RunDir(tmp_path / "run").metrics)

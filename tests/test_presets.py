@@ -227,7 +227,8 @@ def test_the_crossq_sb3_learner_is_the_followups_arm_by_one_name(capsys: pytest.
     assert capsys.readouterr().err == ""
     # Beyond `crossq`'s settings, it sets sb3-contrib's actor and temperature, and nothing else.
     crossq = with_preset(TrainConfig(learner="crossq"), TrainConfig()).sac
-    differ = {f.name for f in dataclasses.fields(crossq) if getattr(crossq, f.name) != getattr(named.sac, f.name)}
+    fields = [f.name for f in dataclasses.fields(crossq)]
+    differ = {name for name in fields if getattr(crossq, name) != getattr(named.sac, name)}
     assert differ == {
         "actor_norm", "init_temperature", "alpha_lr", "alpha_betas", "alpha_loss", "log_std_bound",
         "log_std_min", "init",
