@@ -143,23 +143,20 @@ PRESETS: dict[Preset, Callable[[TrainConfig, TrainConfig], tuple[TrainConfig, li
 """Each preset's rule: (the run's config, the command's defaults) -> (the config, notes to print)."""
 
 
+_CROSSQ: dict[str, object] = {
+    "sac.critic": "crossq",
+    "sac.batch_size": 256,
+    "sac.critic_lr": 1e-3,
+    "sac.actor_lr": 1e-3,
+    "sac.adam_betas": (0.5, 0.999),
+    "sac.policy_delay": 3,
+}
+
 LEARNERS: dict[Learner, dict[str, object]] = {
     "paper": {},
-    "crossq": {
-        "sac.critic": "crossq",
-        "sac.batch_size": 256,
-        "sac.critic_lr": 1e-3,
-        "sac.actor_lr": 1e-3,
-        "sac.adam_betas": (0.5, 0.999),
-        "sac.policy_delay": 3,
-    },
+    "crossq": _CROSSQ,
     "crossq-sb3": {
-        "sac.critic": "crossq",
-        "sac.batch_size": 256,
-        "sac.critic_lr": 1e-3,
-        "sac.actor_lr": 1e-3,
-        "sac.adam_betas": (0.5, 0.999),
-        "sac.policy_delay": 3,
+        **_CROSSQ,
         "sac.actor_norm": "batch-renorm",
         "sac.init_temperature": 1.0,
         "sac.alpha_lr": 1e-3,
