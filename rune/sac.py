@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import Any, Literal, NamedTuple, NotRequired, TypedDict
 
@@ -171,21 +171,17 @@ class SACConfig:
     is slower. Not yet checked for learning over enough seeds (BENCHMARKS.md)."""
 
     def __post_init__(self) -> None:
-        if self.profile not in SAC_PROFILES:
-            raise ValueError(f"unknown SAC profile {self.profile!r}: choose one of {', '.join(SAC_PROFILES)}")
-        if self.critic not in CRITICS:
-            raise ValueError(f"unknown critic {self.critic!r}: choose one of {', '.join(CRITICS)}")
-        if self.actor_norm not in ACTOR_NORMS:
-            choices = ", ".join(ACTOR_NORMS)
-            raise ValueError(f"unknown actor norm {self.actor_norm!r}: choose one of {choices}")
-        if self.log_std_bound not in LOG_STD_BOUNDS:
-            choices = ", ".join(LOG_STD_BOUNDS)
-            raise ValueError(f"unknown log-std bound {self.log_std_bound!r}: choose one of {choices}")
-        if self.alpha_loss not in ALPHA_LOSSES:
-            choices = ", ".join(ALPHA_LOSSES)
-            raise ValueError(f"unknown alpha loss {self.alpha_loss!r}: choose one of {choices}")
-        if self.init not in INITS:
-            raise ValueError(f"unknown init {self.init!r}: choose one of {', '.join(INITS)}")
+        choices: dict[str, tuple[str, Collection[str]]] = {
+            "SAC profile": (self.profile, SAC_PROFILES),
+            "critic": (self.critic, CRITICS),
+            "actor norm": (self.actor_norm, ACTOR_NORMS),
+            "log-std bound": (self.log_std_bound, LOG_STD_BOUNDS),
+            "alpha loss": (self.alpha_loss, ALPHA_LOSSES),
+            "init": (self.init, INITS),
+        }
+        for what, (value, allowed) in choices.items():
+            if value not in allowed:
+                raise ValueError(f"unknown {what} {value!r}: choose one of {', '.join(allowed)}")
         if self.alpha_betas is not None:  # a run record's JSON gives a list
             object.__setattr__(self, "alpha_betas", tuple(self.alpha_betas))
         if self.log_std_min >= self.log_std_max:
