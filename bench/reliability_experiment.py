@@ -141,6 +141,8 @@ def summary(out: Path, seeds: Sequence[int], smoke: bool, overlap: float = OVERL
     covered: list[bool] = []
     for arm in ARMS:
         config = arm_config(out, arm, seeds, 1, smoke, overlap)
+        if not any(cell.run_dir(config.out).exists() for cell in grid(config)):
+            continue  # an arm this experiment did not run (the follow-up runs four of the five)
         for cell in grid(config):
             run_dir = cell.run_dir(config.out)
             final = FinalResult.of(read_metrics(run_dir / METRICS_CSV))
@@ -166,6 +168,9 @@ def verdicts(
         values = success.get(arm, [])
         return sum(values) / len(values) if len(values) == n else math.nan
 
+    def shown(arm: str) -> str:
+        return "unfinished" if math.isnan(mean(arm)) else f"{mean(arm):.3f}"
+
     lines = ["**Declared statistic** (experiments/reliability/README.md):", ""]
     lines.append(
         f"- singled out (the careless labeller's interval wholly above both oracles'), over the "
@@ -178,10 +183,11 @@ def verdicts(
         if math.isnan(alone + weight)
         else ("met" if weight >= alone else "not met")
     )
+    names = {"careful": "`careful` (the whole budget theirs)", "off": "`off`", "model": "`model`"}
+    beside = "".join(f", {name} {shown(arm)}" for arm, name in names.items() if arm in success)
     lines.append(
-        f"- `weight` mean final success {weight:.3f} >= `excluded` (the careful labellers' labels "
-        f"alone) {alone:.3f}: {verdict}; beside them `careful` (the whole budget theirs) "
-        f"{mean('careful'):.3f}, `off` {mean('off'):.3f}, `model` {mean('model'):.3f}"
+        f"- `weight` mean final success {shown('weight')} >= `excluded` (the careful labellers' "
+        f"labels alone) {shown('excluded')}: {verdict}" + (f"; beside them {beside[2:]}" if beside else "")
     )
     return lines
 
