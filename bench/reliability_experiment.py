@@ -141,10 +141,10 @@ def summary(out: Path, seeds: Sequence[int], smoke: bool, overlap: float = OVERL
     covered: list[bool] = []
     for arm in ARMS:
         config = arm_config(out, arm, seeds, 1, smoke, overlap)
-        if not any(cell.run_dir(config.out).exists() for cell in grid(config)):
+        run_dirs = [(cell.seed, cell.run_dir(config.out)) for cell in grid(config)]
+        if not any(run_dir.exists() for _, run_dir in run_dirs):
             continue  # an arm this experiment did not run (the follow-up runs four of the five)
-        for cell in grid(config):
-            run_dir = cell.run_dir(config.out)
+        for seed, run_dir in run_dirs:
             final = FinalResult.of(read_metrics(run_dir / METRICS_CSV))
             entries = _labellers(run_dir) if arm != "careful" else None
             estimates = ["—"] * len(TRUE_EPS) if entries is None else [_interval(e) for e in entries]
@@ -155,7 +155,7 @@ def summary(out: Path, seeds: Sequence[int], smoke: bool, overlap: float = OVERL
             if final is not None:
                 success.setdefault(arm, []).append(final.success)
             cells = ["—", "—"] if final is None else [f"{final.success:.2f}", f"{final.ret:.0f}"]
-            rows.append(f"| {arm} | {cell.seed} | " + " | ".join(cells + estimates) + " |")
+            rows.append(f"| {arm} | {seed} | " + " | ".join(cells + estimates) + " |")
     return "\n".join([*rows, "", *verdicts(success, singled_out, covered, len(seeds))])
 
 
@@ -184,10 +184,11 @@ def verdicts(
         else ("met" if weight >= alone else "not met")
     )
     names = {"careful": "`careful` (the whole budget theirs)", "off": "`off`", "model": "`model`"}
-    beside = "".join(f", {name} {shown(arm)}" for arm, name in names.items() if arm in success)
+    beside = [f"{name} {shown(arm)}" for arm, name in names.items() if arm in success]
+    others = f"; beside them {', '.join(beside)}" if beside else ""
     lines.append(
         f"- `weight` mean final success {shown('weight')} >= `excluded` (the careful labellers' "
-        f"labels alone) {shown('excluded')}: {verdict}" + (f"; beside them {beside[2:]}" if beside else "")
+        f"labels alone) {shown('excluded')}: {verdict}{others}"
     )
     return lines
 
