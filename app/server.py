@@ -90,13 +90,17 @@ class Tab:
     """The Progress tab of the side panel."""
     controls: ControlsView | None
     """The Run tab of the side panel; None in a labeller's tab, which has no Run tab at all."""
+    refreshing: threading.Lock = dataclasses.field(default_factory=threading.Lock, repr=False, compare=False)
+    """Held while the views are brought up to date: a new tab's first refresh and the monitor's
+    may come at once, and a viser folder takes one `with` block at a time."""
 
     def refresh(self, snapshot: RunSnapshot, trainer: TrainerStatus, robot: EvalClip | None = None) -> None:
         """Bring every view up to date (`robot`: the latest evaluation episode, rendered)."""
-        self.labelling.refresh(snapshot, robot)
-        self.progress.render(snapshot, self.labelling.annotator, self.labelling.labelled, robot)
-        if self.controls is not None:
-            self.controls.render(snapshot, trainer)
+        with self.refreshing:
+            self.labelling.refresh(snapshot, robot)
+            self.progress.render(snapshot, self.labelling.annotator, self.labelling.labelled, robot)
+            if self.controls is not None:
+                self.controls.render(snapshot, trainer)
 
 
 class App:
