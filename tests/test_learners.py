@@ -275,17 +275,17 @@ SB3_CHOICES = {
 
 
 @pytest.mark.parametrize(
-    "options",
-    [{"actor_norm": "none"}, {"actor_norm": "batch-renorm"}, SB3_CHOICES],
-    ids=["none", "batch-renorm", "sb3"],
+    "options", [{"actor_norm": "none"}, {"actor_norm": "batch-renorm"}], ids=["none", "batch-renorm"]
 )
 def test_crossq_beats_a_random_policy_on_reach(options: dict[str, object], tmp_path: Path) -> None:
-    # Measured on seeds 0-2 at 3000 steps against a random policy's 67-72: 51-187 (seed 1, here:
-    # 111), and 100-233 with the actor's batch renorm (seed 1: 233); with all of sb3-contrib's
-    # choices, seed 1: 139. Reach rewards each step for
-    # nearing the goal, so a learner that gets its target wrong can still beat a random policy
+    # Seed 1 at 3000 steps, against a random policy's 67: 111 on the AMD EPYC (Zen 3) and 120 on the
+    # Intel Xeon (AVX-512), and 233 and 154 with the actor's batch renorm. Reach rewards each step
+    # for nearing the goal, so a learner that gets its target wrong can still beat a random policy
     # here (a target at the current state-action, seed 1: 96 and 149); the target's own test above
-    # is the one that catches that.
+    # is the one that catches that. `crossq-sb3`'s further choices are left out: starting at
+    # temperature 1, they beat 1.3 times a random policy on 3 of seeds 0-4 at 3000 steps on the
+    # Intel machine (0.85-2.71 times) and 4 of 5 at 5000, too few for a one-seed check; their maths
+    # has its tests in test_sac.py, and their learning is the learner study's (BENCHMARKS.md).
     sac = dataclasses.replace(CROSSQ, hidden=64, batch_size=128, **options)  # type: ignore[arg-type]
     config = dataclasses.replace(LEARNS, sac=sac, run_dir=tmp_path / "run", seed=1)
     run_training(config, labeller_for)
