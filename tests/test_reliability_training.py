@@ -139,7 +139,13 @@ def test_excluded_labellers_are_left_out_of_training_but_counted_in_the_budget(t
         store.set_excluded(RUN, "cy", True)
         kept = crowd.training_labels(store, RUN, "weight")
         assert {i.label.annotator for i in kept.labelled} == {"ada", "bo"}
-        assert kept.budget_labels == every.budget_labels == len(store.answered_pairs(RUN)) == 30
+        assert (
+            kept.budget_labels
+            == every.budget_labels
+            == len(store.answered_pairs(RUN))
+            == store.count_answered(RUN)
+            == 30
+        )
         assert len(every.labelled) > 30  # the overlaps train too
         assert kept.weight is not None and kept.weight.mean() == pytest.approx(1.0)
         assert every.weight is None and every.eps is None
