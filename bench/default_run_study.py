@@ -8,7 +8,8 @@ counts once it has evaluated at `--steps`. Per run: the final success (mean of t
 evaluations), the steps to the learner study's criterion (the first three evaluations in a row
 averaging >= 0.9), the reward model's prequential accuracy at its last retraining and over the
 whole run (each retraining's accuracy on the labels that arrived since the one before, weighted
-by their count), the EPIC distance at the last evaluation, and the run's recorded wall minutes.
+by their count), the EPIC distance, the learner's temperature and its policy's entropy at the last
+evaluation, and the run's recorded wall minutes.
 Per arm, method and budget: mean ± std of the final success, the per-seed values, and how many
 seeds end at >= 0.9. Then one of the two declared rules, for the arms in `--arms`' order:
 
@@ -55,6 +56,10 @@ class Run:
     prequential_run: float
     epic: float
     """EPIC distance at the last evaluation."""
+    alpha: float
+    """The learner's temperature at the last evaluation."""
+    entropy: float
+    """The policy's entropy (nats) at the last evaluation."""
     minutes: float
 
 
@@ -71,6 +76,7 @@ def read_run(path: Path, seed: int, steps: int) -> Run | None:
     counts = logged.get(metrics.REWARD_PREQUENTIAL_LABELS, {})
     weighted = [(accuracy[s] * counts[s], counts[s]) for s in accuracy if counts.get(s)]
     epic = logged.get(metrics.REWARD_EPIC, {})
+    alpha, entropy = logged.get(metrics.SAC_ALPHA, {}), logged.get(metrics.SAC_ENTROPY, {})
     seconds = logged.get(metrics.SECONDS, {})
     return Run(
         seed=seed,
@@ -79,6 +85,8 @@ def read_run(path: Path, seed: int, steps: int) -> Run | None:
         prequential_last=accuracy[max(accuracy)] if accuracy else math.nan,
         prequential_run=sum(a for a, _ in weighted) / sum(n for _, n in weighted) if weighted else math.nan,
         epic=epic[max(epic)] if epic else math.nan,
+        alpha=alpha[max(alpha)] if alpha else math.nan,
+        entropy=entropy[max(entropy)] if entropy else math.nan,
         minutes=seconds[max(seconds)] / 60 if seconds else math.nan,
     )
 
@@ -177,11 +185,13 @@ def summary(out: Path, arm_names: list[str], steps: int, seeds: int, rule: str =
     lines = [
         f"Runs cut at {steps} steps. Final success: the mean of the last 3 evaluations (10 episodes each).",
         "Prequential accuracy: the reward model's on the labels that arrived since its last retraining,"
-        " at its last retraining and over the run; EPIC at the last evaluation.",
+        " at its last retraining and over the run; EPIC, the temperature and the policy's entropy"
+        " (nats) at the last evaluation.",
         "",
         "| arm | method | labels | final success | per seed | seeds >= 0.9 | criterion per seed"
-        " | prequential, last | prequential, run | EPIC, end | wall minutes |",
-        "| --- | --- | ---: | ---: | --- | ---: | --- | --- | --- | --- | --- |",
+        " | prequential, last | prequential, run | EPIC, end | temperature, end | entropy, end"
+        " | wall minutes |",
+        "| --- | --- | ---: | ---: | --- | ---: | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, cells in arms.items():
         for (method, feedback), runs in sorted(cells.items(), key=lambda kv: (kv[0][0], -kv[0][1])):
@@ -192,7 +202,8 @@ def summary(out: Path, arm_names: list[str], steps: int, seeds: int, rule: str =
                 f" | {_each(runs, 'final', '.2f')} | {sum(v >= SOLVED for v in finals)} of {len(runs)}"
                 f" | {', '.join(_steps(r.criterion) for r in runs)}"
                 f" | {_each(runs, 'prequential_last', '.2f')} | {_each(runs, 'prequential_run', '.2f')}"
-                f" | {_each(runs, 'epic', '.2f')}"
+                f" | {_each(runs, 'epic', '.2f')} | {_each(runs, 'alpha', '.3f')}"
+                f" | {_each(runs, 'entropy', '.1f')}"
                 f" | {_each(runs, 'minutes', '.1f')} |"
             )
     if rule == "study":
