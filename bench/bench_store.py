@@ -1,8 +1,12 @@
-"""How fast the preference store takes labels: concurrent writer processes, and one process's round trips.
+"""How fast the preference store takes labels (concurrent writer processes, and one process's round
+trips), and what the trainer's count of the budget spent costs.
 
-    .venv/bin/python bench/bench_store.py [--writers 4] [--labels-per-writer 1500]
+    .venv/bin/python bench/bench_store.py [--writers 4] [--labels-per-writer 1500] [--budget 200]
 
 Each label is what a labeller does: `claim_next` then `submit_label`, two IMMEDIATE transactions.
+The budget count is the question the trainer asks every step of the `sessions` schedule (and every
+50 steps of `continuous`): how many labels count against the budget, on a run holding `--budget` of
+them, by `Store.count_answered` and by the list it replaced, `len(Store.answered_pairs(...))`.
 """
 
 from __future__ import annotations
@@ -34,6 +38,10 @@ class BenchConfig:
     """Labels each writer process gives."""
     round_trips: int = 2000
     """Claim-then-label round trips timed in a single process."""
+    budget: int = 200
+    """Labels in the run whose budget count is timed."""
+    counts: int = 500
+    """Budget counts timed, each way."""
     segment_length: int = 50
     """Steps per stored segment (the paper's H)."""
     directory: Path | None = None
@@ -107,8 +115,28 @@ def round_trips(store_dir: Path, count: int) -> np.ndarray:
     return times
 
 
+def budget_counts(store_dir: Path, labels: int, counts: int) -> tuple[float, float]:
+    """Median seconds of one budget count on a run with `labels` labels: by SQL, and by the list."""
+    with Store.open(store_dir) as store:
+        for _ in range(labels):
+            _label(store, "solo")
+        timed = {}
+        for name, count in (
+            ("sql", lambda: store.count_answered(RUN)),
+            ("list", lambda: len(store.answered_pairs(RUN))),
+        ):
+            assert count() == labels
+            times = np.empty(counts)
+            for i in range(counts):
+                start = time.perf_counter()
+                count()
+                times[i] = time.perf_counter() - start
+            timed[name] = float(np.median(times))
+    return timed["sql"], timed["list"]
+
+
 def main(config: BenchConfig) -> None:
-    """Run both cases on one fresh store and print a table."""
+    """Run the cases on fresh stores and print a table."""
     with tempfile.TemporaryDirectory(dir=config.directory) as directory:
         store_dir = Path(directory)
         _seed(
@@ -116,6 +144,9 @@ def main(config: BenchConfig) -> None:
         )
         labels, seconds = concurrent_labels_per_second(store_dir, config)
         solo = round_trips(store_dir, config.round_trips)
+    with tempfile.TemporaryDirectory(dir=config.directory) as directory:
+        _seed(Path(directory), config.budget, config.segment_length)
+        sql, listed = budget_counts(Path(directory), config.budget, config.counts)
     p50, p99 = np.percentile(solo, [50, 99]) * 1000
     cpus = multiprocessing.cpu_count()
     print(f"store benchmark: SQLite {sqlite3.sqlite_version}, WAL, synchronous=NORMAL, {cpus} CPUs")
@@ -127,6 +158,11 @@ def main(config: BenchConfig) -> None:
     print(
         _row(solo_case, len(solo), f"{solo.sum():.2f}", len(solo) / solo.sum())
         + f"   p50 {p50:.2f} ms, p99 {p99:.2f} ms"
+    )
+    print(
+        f"budget count on a run of {config.budget} labels, median of {config.counts}:"
+        f" count_answered {sql * 1000:.3f} ms, len(answered_pairs) {listed * 1000:.3f} ms"
+        f" ({listed / sql:.0f}x)"
     )
 
 
