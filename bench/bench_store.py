@@ -6,7 +6,7 @@ trips), and what the trainer's count of the budget spent costs.
 Each label is what a labeller does: `claim_next` then `submit_label`, two IMMEDIATE transactions.
 The budget count is the question the trainer asks every step of the `sessions` schedule (and every
 50 steps of `continuous`): how many labels count against the budget, on a run holding `--budget` of
-them, by `Store.count_answered` and by the list it replaced, `len(Store.answered_pairs(...))`.
+them, by `Store.count_labels(..., skips=False)` and by the list it replaced, `len(Store.answered_pairs(...))`.
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ def budget_counts(store_dir: Path, labels: int, counts: int) -> tuple[float, flo
             _label(store, "solo")
         timed = {}
         for name, count in (
-            ("sql", lambda: store.count_answered(RUN)),
+            ("sql", lambda: store.count_labels(RUN, skips=False)),
             ("list", lambda: len(store.answered_pairs(RUN))),
         ):
             assert count() == labels
@@ -161,7 +161,7 @@ def main(config: BenchConfig) -> None:
     )
     print(
         f"budget count on a run of {config.budget} labels, median of {config.counts}:"
-        f" count_answered {sql * 1000:.3f} ms, len(answered_pairs) {listed * 1000:.3f} ms"
+        f" count_labels {sql * 1000:.3f} ms, len(answered_pairs) {listed * 1000:.3f} ms"
         f" ({listed / sql:.0f}x)"
     )
 

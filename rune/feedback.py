@@ -51,7 +51,7 @@ class FeedbackLoop:
 
     def labels_used(self) -> int:
         """Labels that count against the budget: every answer but a skip."""
-        return self.store.count_answered(self.run_id)
+        return self.store.count_labels(self.run_id, skips=False)
 
     def budget_left(self) -> int:
         """Labels the run may still ask for."""

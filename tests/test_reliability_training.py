@@ -143,7 +143,7 @@ def test_excluded_labellers_are_left_out_of_training_but_counted_in_the_budget(t
             kept.budget_labels
             == every.budget_labels
             == len(store.answered_pairs(RUN))
-            == store.count_answered(RUN)
+            == store.count_labels(RUN, skips=False)
             == 30
         )
         assert len(every.labelled) > 30  # the overlaps train too

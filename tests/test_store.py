@@ -252,7 +252,10 @@ def test_undo_gives_the_query_back_to_its_labeller(store: Store, rng: np.random.
     store.claim_next(RUN, "tab")  # the tab moved on to the next pair before undoing
     undone = store.undo_last("tab")
     assert undone.id == query.id and undone.status == "leased"
-    assert store.count_labels(RUN) == store.count_answered(RUN) == 0 and store.answered_pairs(RUN) == []
+    assert (
+        store.count_labels(RUN) == store.count_labels(RUN, skips=False) == 0
+        and store.answered_pairs(RUN) == []
+    )
     assert store.claim_next(RUN, "tab").id == query.id  # the undone pair is shown again first
     store.submit_label(query.id, "tab", "right", "ada", "human")
     assert [label.choice for label in store.labels_for_session(RUN, 0)] == ["right"]
@@ -269,7 +272,7 @@ def test_training_sees_answered_pairs_without_skips(store: Store, rng: np.random
         store.submit_label(query.id, "teacher", choice, "oracle", "scripted", seconds=0.0)
     pairs = store.answered_pairs(RUN)
     assert sorted(p.label for p in pairs) == [0.0, 0.5, 1.0]
-    assert {p.query_id for p in pairs} < set(ids) and store.count_answered(RUN) == 3
+    assert {p.query_id for p in pairs} < set(ids) and store.count_labels(RUN, skips=False) == 3
     assert store.count_labels(RUN) == 4 and store.pending_count(RUN, 0) == 0
 
 

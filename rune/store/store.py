@@ -742,24 +742,14 @@ class Store:
             if (value := lq.label.value) is not None
         ]
 
-    def count_answered(self, run_id: str) -> int:
-        """`len(answered_pairs(run_id))` in one count: the labels the budget counts, skips and
-        checks left out. The trainer asks this every step, so it reads no rows."""
+    def count_labels(self, run_id: str, skips: bool = True) -> int:
+        """How many queries of the run have a label (checks are not counted): with `skips`, the
+        feedback spent; without, `len(answered_pairs(run_id))`, the labels the budget counts, which
+        the trainer asks every step, so this reads no rows."""
         row = self._one(
             "SELECT count(*) FROM labels l JOIN queries q ON q.id = l.query_id"
-            " WHERE q.run_id = ? AND l.undone_at IS NULL AND q.copy_of IS NULL AND l.choice != 'skip'",
-            [run_id],
-        )
-        assert row is not None
-        return int(row[0])
-
-    def count_labels(self, run_id: str) -> int:
-        """How many queries of the run have a label, skips included (the feedback spent; checks
-        are not counted)."""
-        row = self._one(
-            "SELECT count(*) FROM labels l JOIN queries q ON q.id = l.query_id"
-            " WHERE q.run_id = ? AND l.undone_at IS NULL AND q.copy_of IS NULL",
-            [run_id],
+            " WHERE q.run_id = ? AND l.undone_at IS NULL AND q.copy_of IS NULL AND (? OR l.choice != 'skip')",
+            [run_id, skips],
         )
         assert row is not None
         return int(row[0])
