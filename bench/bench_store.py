@@ -4,9 +4,10 @@ trips), and what the trainer's count of the budget spent costs.
     .venv/bin/python bench/bench_store.py [--writers 4] [--labels-per-writer 1500] [--budget 200]
 
 Each label is what a labeller does: `claim_next` then `submit_label`, two IMMEDIATE transactions.
-The budget count is the question the trainer asks every step of the `sessions` schedule (and every
-50 steps of `continuous`): how many labels count against the budget, on a run holding `--budget` of
-them, by `Store.count_labels(..., skips=False)` and by the list it replaced, `len(Store.answered_pairs(...))`.
+The budget count is the question the trainer asks every step of the `sessions` schedule once the
+budget is spent (and every 50 steps of `continuous`): how many labels count against the budget, on
+a run holding `--budget` of them, by `Store.count_labels(..., skips=False)` and by the list it
+replaced, `len(Store.answered_pairs(...))`.
 """
 
 from __future__ import annotations
