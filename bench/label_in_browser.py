@@ -30,7 +30,9 @@ Reported per seed (the figures are declared here, before the runs):
 
 Written to `--out/seed-N/`: `labels.csv` (per label: query id, choice, seconds on screen, seconds
 from the previous click to this pair being clickable), the run's `metrics.csv`, screenshots, and to
-`--out/summary.md` the table over seeds.
+`--out/summary.md` the table over seeds. Each seed's figures are kept in `seed-N/result.json`; a
+seed that has one is read back rather than run again, so a benchmark cut short goes on where it
+stopped (delete the file to run that seed again).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ import argparse
 import csv
 import dataclasses
 import datetime
+import json
 import re
 import shutil
 import subprocess
@@ -94,6 +97,8 @@ class SeedResult:
     final_success: float
     """Mean of the last 3 evaluations."""
     evaluations: list[tuple[int, float]]
+    held_minutes: float = 0.0
+    """Wall minutes training held for labels that trailed the pace (`--hold-behind`)."""
 
 
 def start_serve(out: Path, port: int, options: list[str]) -> tuple[subprocess.Popen[bytes], str, str]:
@@ -182,7 +187,13 @@ def run_seed(browser: Any, out: Path, seed: int, port: int, look: float, options
         wall_minutes=(end - start) / 60,
         final_success=float(np.mean([s for _, s in evaluations[-3:]])) if evaluations else float("nan"),
         evaluations=evaluations,
+        held_minutes=_last(out / "metrics.csv", metrics.HELD_SECONDS) / 60,
     )
+
+
+def _read_result(path: Path) -> SeedResult:
+    kept = json.loads(path.read_text())
+    return SeedResult(**{**kept, "evaluations": [tuple(e) for e in kept["evaluations"]]})
 
 
 def _step_rate(store: Store, run_id: str, t0: float, t1: float) -> float:
@@ -211,6 +222,13 @@ def _rate_after_budget(path: Path, budget: int) -> float:
     first, last = spent[0], spent[-1]
     training = (seconds[last] - seconds[first]) - (evals[last] - evals[first])
     return (last - first) / training if training > 0 else float("nan")
+
+
+def _last(path: Path, name: str) -> float:
+    """The last value logged under `name` (0 if none was)."""
+    with path.open() as f:
+        values = [(int(r["step"]), float(r["value"])) for r in csv.DictReader(f) if r["name"] == name]
+    return max(values)[1] if values else 0.0
 
 
 def _evaluations(path: Path) -> list[tuple[int, float]]:
@@ -242,8 +260,8 @@ def summary(results: list[SeedResult], look: float, options: list[str]) -> str:
         "",
         "| seed | URL to first pair (s) | no-pair share | no-pair share while due | labels"
         " | labelling (min) | labelling span (min) | steps/s while labelling | steps/s after the budget"
-        " | wall time (min) | final success (last 3 evals) | evaluations |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        " | held for labels (min) | wall time (min) | final success (last 3 evals) | evaluations |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
         evals = ", ".join(f"{s:.1f}" for _, s in r.evaluations)
@@ -251,7 +269,7 @@ def summary(results: list[SeedResult], look: float, options: list[str]) -> str:
             f"| {r.seed} | {r.first_pair:.1f} | {100 * r.no_pair_share:.1f}%"
             f" | {100 * r.no_pair_share_due:.1f}% | {r.labels} | {r.labelling_minutes:.1f}"
             f" | {r.span_minutes:.1f} | {r.steps_per_second:.1f} | {r.steps_per_second_after:.1f}"
-            f" | {r.wall_minutes:.1f}"
+            f" | {r.held_minutes:.1f} | {r.wall_minutes:.1f}"
             f" | {r.final_success:.2f} | {evals} |"
         )
     columns = [
@@ -263,6 +281,7 @@ def summary(results: list[SeedResult], look: float, options: list[str]) -> str:
         mean_std([r.span_minutes for r in results]),
         mean_std([r.steps_per_second for r in results]),
         mean_std([r.steps_per_second_after for r in results]),
+        mean_std([r.held_minutes for r in results]),
         mean_std([r.wall_minutes for r in results]),
         mean_std([r.final_success for r in results]),
         "",
@@ -286,7 +305,13 @@ def main() -> None:
         browser = playwright.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
         for seed in args.seeds:
             out = args.out / f"seed-{seed}"
+            kept = out / "result.json"
+            if kept.exists():
+                results.append(_read_result(kept))
+                print(f"seed {seed}: read back from {kept}", flush=True)
+                continue
             results.append(run_seed(browser, out, seed, args.port, args.look, args.serve_options))
+            kept.write_text(json.dumps(dataclasses.asdict(results[-1]), indent=1) + "\n")
             (args.out / "summary.md").write_text(summary(results, args.look, args.serve_options))
             print(summary(results, args.look, args.serve_options), flush=True)
         browser.close()

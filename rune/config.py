@@ -157,6 +157,13 @@ class TrainConfig:
     spend_by: float = 0.35
     """`continuous`: fraction of the run's steps by which the whole budget is open to labelling;
     the budget opens evenly from the seed steps to there."""
+    hold_behind: int = 0
+    """`continuous`: training holds while the labels given trail the pace by more than this many
+    pairs, so that a labeller slower than the pace still labels the behaviour it was paced for
+    (0: training never holds)."""
+    hold_limit: float = 600.0
+    """`continuous`: most wall seconds a run holds for labels, in all (`hold_behind`); past them it
+    trains on without waiting."""
     segment_length: int = 50
     """Steps per segment shown in a query."""
     ensemble_size: int = 3
@@ -410,6 +417,10 @@ def _validate_continuous(config: TrainConfig) -> None:
         )
     if not 0 < config.spend_by <= 1:
         raise ConfigError(f"--spend-by must lie in (0, 1], got {config.spend_by}")
+    if config.hold_behind < 0:
+        raise ConfigError(f"--hold-behind counts pairs: give 0 (never) or more, not {config.hold_behind}")
+    if config.hold_limit < 0:
+        raise ConfigError(f"--hold-limit is in seconds: give 0 or more, not {config.hold_limit}")
     if round(config.spend_by * config.steps) <= config.seed_steps:
         raise ConfigError(
             f"--spend-by {config.spend_by} of {config.steps} steps ends before the {config.seed_steps} seed "

@@ -84,6 +84,8 @@ class Progress:
     checkpoint."""
     eval_seconds: float = 0.0
     """Of those, the seconds spent in evaluations."""
+    held_seconds: float = 0.0
+    """`continuous`: wall seconds training held for labels that trailed the pace (`hold_behind`)."""
 
 
 class CheckpointError(RuntimeError):
@@ -113,6 +115,8 @@ PAUSE_CHECK_EVERY = 50
 """Env steps between checks of whether the app paused the run (PPO checks once per rollout)."""
 PAUSE_POLL_SECONDS = 0.5
 """How often a paused run checks whether it may continue."""
+HOLD_POLL_SECONDS = 0.05
+"""How often training held for labels (`hold_behind`) looks for new ones."""
 RELABEL_CHUNK = 2048
 """`continuous`: buffer slots relabelled per environment step after a reward training, so SAC
 never stops for a whole pass (about 1 ms per thousand slots on two cores)."""
@@ -199,6 +203,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.next_check = 0
         self.labels_remain = True
         """Whether the budget had labels left at the last look (hybrid replay stops once it has none)."""
+        self._stop: StopSignal | None = None
 
     # What each algorithm supplies.
 
@@ -233,6 +238,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         from tqdm import tqdm
 
         p, c = self.progress, self.config
+        self._stop = stop
         self._collector = Collector(self.env, self.buffer, p.episode)
         bar = tqdm(
             total=c.steps, initial=p.env_step, disable=not progress_bar, unit="step", dynamic_ncols=True
@@ -290,7 +296,29 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         return self.feedback.budget_left() > 0
 
     def feedback_as_labels_arrive(self) -> None:
-        """`continuous`: top the queue of pairs up, retrain on new labels, end pre-training when due.
+        """`continuous`: take in new labels (`take_labels`); then, with `hold_behind` set, hold
+        while the labels given trail the pace by more than it, taking them in as they come, until
+        they catch up, `hold_limit` seconds of holding are spent, or the run is stopped."""
+        used = self.take_labels()
+        c, p = self.config, self.progress
+        if not c.hold_behind or self.schedule.behind(p.env_step, used) <= c.hold_behind:
+            return
+        previous, start = self.phase, time.monotonic()
+        self.set_phase("waiting for labels")
+        while self.schedule.behind(p.env_step, used) > c.hold_behind:
+            held = p.held_seconds + time.monotonic() - start
+            if held >= c.hold_limit or (self._stop is not None and self._stop.is_set()):
+                break
+            time.sleep(HOLD_POLL_SECONDS)
+            self.store.heartbeat(self.run_id)
+            used = self.take_labels()
+        p.held_seconds += time.monotonic() - start
+        if previous is not None:
+            self.set_phase(previous)
+
+    def take_labels(self) -> int:
+        """`continuous`: top the queue of pairs up, retrain on new labels, end pre-training when
+        due; return the labels used.
 
         Nothing here waits: pairs are asked within the schedule's pace, a scripted teacher answers
         what is pending at once, and the reward model retrains every `retrain_every` new labels
@@ -312,6 +340,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         if not p.pretrained and p.sessions_trained > 0 and p.env_step >= self.schedule.first_session:
             self.learned_from_session(first=True)
             p.pretrained = True
+        return used
 
     def take_the_freed_cores(self) -> None:
         """With the budget spent nothing is left to render: train on `threads_when_spent` threads."""
@@ -510,6 +539,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             metrics.BETA: self.beta(p.env_step),
             metrics.SECONDS: p.seconds,
             metrics.EVAL_SECONDS: p.eval_seconds,
+            **({metrics.HELD_SECONDS: p.held_seconds} if self.config.hold_behind else {}),
         }
         values.update(self.learner_metrics())
         if self.coverage is not None and p.sessions_trained > 0:

@@ -15,6 +15,9 @@ Two schedules (`--schedule`):
 
   pairs (capped at the budget), so the whole budget is open by `spend_by` of the run. A labeller
   slower than that pace never meets the cap: the queue stays full and they label as they go.
+  With `hold_behind` set, training holds while the labels given trail the allowance by more than
+  that many pairs (for at most `hold_limit` seconds in all), so a slow labeller's labels still
+  describe the behaviour the pace was set for.
 
 Both the trainer (what to ask when) and the app (what to tell a person with nothing to label)
 ask this module.
@@ -115,6 +118,10 @@ class Schedule:
 
     def _spend_span(self) -> int:
         return max(1, round(self.spend_by * self.steps) - self.first_query)
+
+    def behind(self, env_step: int, labels_used: int) -> int:
+        """`continuous`: how many pairs the labels given trail the pace by at `env_step`."""
+        return max(0, self.allowance(env_step) - labels_used)
 
     def to_ask(self, env_step: int, labels_used: int, waiting: int) -> int:
         """`continuous`: pairs to ask now, given the labels used and the pairs still waiting.

@@ -17,7 +17,8 @@ from rune.sac import SACConfig
 from rune.schedule import Schedule
 from rune.store import Store
 from rune.train import TRAINERS, Trainer, run_training
-from teachers import labeller_for
+from teachers import labeller_for, make_teacher
+from teachers.scripted import run_labeller
 
 PACED = Schedule(
     first_session=5000, interval=2500, steps=30_000, budget=200, session_size=50, kind="continuous",
@@ -60,6 +61,8 @@ def test_to_ask_fills_the_queue_between_its_marks_within_the_pace() -> None:
         ({"queue_min": 12, "queue_max": 10}, "--queue-min"),
         ({"spend_by": 0.0}, "--spend-by"),
         ({"spend_by": 0.01, "steps": 50_000}, "--spend-by"),
+        ({"hold_behind": -1}, "--hold-behind"),
+        ({"hold_limit": -1.0}, "--hold-limit"),
     ],
 )
 def test_bad_continuous_options_name_the_flag(overrides: dict[str, object], message: str) -> None:
@@ -98,7 +101,8 @@ def test_a_continuous_run_never_waits_keeps_its_queue_and_learns_as_labels_arriv
 
     monkeypatch.setattr(FeedbackLoop, "ask", watched_ask)
     monkeypatch.setitem(TRAINERS, "sac", kept)
-    run_training(dataclasses.replace(TINY, run_dir=tmp_path), labeller_for)
+    # Holding for labels behind the pace is on, but a scripted teacher keeps the pace: it never holds.
+    run_training(dataclasses.replace(TINY, run_dir=tmp_path, hold_behind=TINY.queue_min), labeller_for)
 
     schedule = Schedule.of(TINY)
     assert asked[0][0] == TINY.seed_steps  # the first pairs come straight after the seed steps
@@ -113,9 +117,11 @@ def test_a_continuous_run_never_waits_keeps_its_queue_and_learns_as_labels_arriv
         trained_at = [p.step for p in store.metrics(run_id, "reward/labels")]
         prequential = [(p.step, p.value) for p in store.metrics(run_id, metrics.REWARD_PREQUENTIAL_ACCURACY)]
         measured_on = [int(p.value) for p in store.metrics(run_id, metrics.REWARD_PREQUENTIAL_LABELS)]
+        held = [p.value for p in store.metrics(run_id, metrics.HELD_SECONDS)]
         assert store.pending_count(run_id) == 0
     assert len(answered) == TINY.feedback
     assert "waiting for labels" not in phases and phases[-1] == "done"
+    assert held == [0.0]  # logged at the one evaluation, the last
     assert phases.index("learning") > phases.index("pre-training")
     # Retrained every `retrain_every` labels (the scripted teacher answers at once), the last
     # labels too; each training on more labels than the one before.
@@ -185,3 +191,57 @@ def test_a_continuous_run_killed_midway_resumes_without_waiting_or_asking_again(
     assert labelled[: len(first)] == first and len(labelled) == TINY.feedback
     assert len({query for query, _ in labelled}) == len(labelled)
     assert "waiting for labels" not in phases
+
+
+def slow_labeller(most: int | None = None):  # type: ignore[no-untyped-def]
+    """A labeller for `run_training` that answers one pair each time the loop looks (every 50 steps,
+    and every poll while training holds), so slower than TINY's pace; none after `most` labels."""
+
+    def make(config: TrainConfig, store: Store, run_id: str):  # type: ignore[no-untyped-def]
+        rng = np.random.default_rng(0)
+        teacher = make_teacher("oracle", rng=rng, episode_length=config.max_episode_steps)
+
+        def answer() -> None:
+            if most is None or store.count_labels(run_id) < most:
+                run_labeller(store, run_id, teacher, holder="slow", max_labels=1)
+
+        return answer
+
+    return make
+
+
+def labels_at_evaluations(run_dir: Path) -> tuple[list[tuple[int, int]], list[float], list[str]]:
+    with Store.open(run_dir) as store:
+        run_id = store.runs()[0].id
+        labels = [(m.step, int(m.value)) for m in store.metrics(run_id, metrics.LABELS)]
+        held = [m.value for m in store.metrics(run_id, metrics.HELD_SECONDS)]
+        phases = [e.message for e in store.events(run_id, "phase")]
+    return labels, held, phases
+
+
+def test_with_hold_behind_a_slow_labellers_labels_keep_the_pace(tmp_path: Path) -> None:
+    paced = dataclasses.replace(TINY, eval_every=100, hold_behind=3)
+    schedule = Schedule.of(paced)
+    run_training(dataclasses.replace(paced, run_dir=tmp_path / "held"), slow_labeller())
+    run_training(dataclasses.replace(paced, run_dir=tmp_path / "free", hold_behind=0), slow_labeller())
+    held, held_seconds, phases = labels_at_evaluations(tmp_path / "held")
+    free, free_seconds, _ = labels_at_evaluations(tmp_path / "free")
+    # Held, the labels trail the pace by at most `hold_behind` where the loop last looked (it looks
+    # every 50 steps).
+    for step, labels in held:
+        assert schedule.behind(step - 50, labels) <= paced.hold_behind, (step, labels)
+    assert dict(held)[900] >= paced.feedback - paced.hold_behind  # the pace opened them all at 840
+    # Not held, the same labeller trails it far: one label per 50 steps against the pace's 25.
+    assert dict(free)[900] <= paced.feedback // 2 + 5
+    assert 0 < held_seconds[-1] < paced.hold_limit and not free_seconds
+    assert "waiting for labels" in phases and phases[-1] == "done"
+
+
+def test_a_run_holds_for_labels_no_longer_than_hold_limit(tmp_path: Path) -> None:
+    # The labeller walks away after 8 labels: the run holds for its limit, then trains on to the end.
+    config = dataclasses.replace(TINY, eval_every=700, hold_behind=3, hold_limit=1.5, run_dir=tmp_path)
+    run_training(config, slow_labeller(most=8))
+    labels, held_seconds, phases = labels_at_evaluations(tmp_path)
+    assert labels[-1] == (TINY.steps, 8)
+    assert config.hold_limit <= held_seconds[-1] < config.hold_limit + 0.5
+    assert phases[-1] == "done"
