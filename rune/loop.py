@@ -117,6 +117,9 @@ PAUSE_POLL_SECONDS = 0.5
 """How often a paused run checks whether it may continue."""
 HOLD_POLL_SECONDS = 0.05
 """How often training held for labels (`hold_behind`) looks for new ones."""
+HOLD_HEARTBEAT_SECONDS = 1.0
+"""How often training held for labels tells the app it is alive (a write to the store) and looks
+whether the app paused the run."""
 RELABEL_CHUNK = 2048
 """`continuous`: buffer slots relabelled per environment step after a reward training, so SAC
 never stops for a whole pass (about 1 ms per thousand slots on two cores)."""
@@ -298,21 +301,24 @@ class RunLoop(abc.ABC, Generic[AgentT]):
     def feedback_as_labels_arrive(self) -> None:
         """`continuous`: take in new labels (`take_labels`); then, with `hold_behind` set, hold
         while the labels given trail the pace by more than it, taking them in as they come, until
-        they catch up, `hold_limit` seconds of holding are spent, or the run is stopped."""
+        they catch up, `hold_limit` seconds of holding are spent, or the run is stopped. A pause
+        from the app during a hold is kept, and its time not counted as held."""
         used = self.take_labels()
         c, p = self.config, self.progress
         if not c.hold_behind or self.schedule.behind(p.env_step, used) <= c.hold_behind:
             return
-        previous, start = self.phase, time.monotonic()
+        previous, beat = self.phase, time.monotonic()
         self.set_phase("waiting for labels")
-        while self.schedule.behind(p.env_step, used) > c.hold_behind:
-            held = p.held_seconds + time.monotonic() - start
-            if held >= c.hold_limit or (self._stop is not None and self._stop.is_set()):
+        while self.schedule.behind(p.env_step, used) > c.hold_behind and p.held_seconds < c.hold_limit:
+            if self._stop is not None and self._stop.is_set():
                 break
+            then = time.monotonic()
             time.sleep(HOLD_POLL_SECONDS)
-            self.store.heartbeat(self.run_id)
             used = self.take_labels()
-        p.held_seconds += time.monotonic() - start
+            p.held_seconds += time.monotonic() - then
+            if time.monotonic() - beat >= HOLD_HEARTBEAT_SECONDS:
+                self.hold_while_paused()  # tells the app the trainer is alive
+                beat = time.monotonic()
         if previous is not None:
             self.set_phase(previous)
 
