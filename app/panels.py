@@ -147,6 +147,12 @@ def summary_text(snapshot: RunSnapshot, annotator: str | None, labelled: int) ->
             f"**Queue:** {counted(snapshot.session_waiting, 'pair')} ready; labels paced over the run, "
             f"{pace_text(schedule, snapshot.env_step)}"
         )
+        if snapshot.phase == "waiting for labels" and snapshot.status == "running":
+            behind = schedule.behind(snapshot.env_step, snapshot.labels_used)
+            lines.append(
+                f"**Training holds** for the labels to catch up with the pace ({counted(behind, 'label')} "
+                "behind): it goes on as they come"
+            )
     elif snapshot.session is not None:
         lines.append(
             f"**Feedback session {snapshot.session}:** {snapshot.session_answered} answered, "

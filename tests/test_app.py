@@ -251,6 +251,24 @@ def test_the_wait_is_estimated_from_the_current_phase_only(tmp_path: Path) -> No
         assert "after about 3,000 more environment steps (about 10 s)" in reader.read().next_pairs
 
 
+def test_the_progress_summary_says_when_training_holds_for_labels(tmp_path: Path) -> None:
+    config = TrainConfig(task=TASK, run_dir=tmp_path / "run", schedule="continuous", hold_behind=10)
+    with Store.open(tmp_path / "run") as store:
+        store.create_run("run", json.loads(json.dumps(dataclasses.asdict(config), default=str)))
+        store.set_run_status("run", "running")
+        store.add_event("run", "phase", "learning")
+        store.add_metrics("run", 9000, {metrics.TRAIN_RETURN: 0.0})
+        learning = SnapshotReader(store, "run").read()
+        store.add_event("run", "phase", "waiting for labels")
+        holding = SnapshotReader(store, "run").read()
+    assert learning.schedule is not None and learning.env_step == 9000
+    assert "holds" not in summary_text(learning, None, labelled=0)
+    behind = learning.schedule.allowance(9000)  # no labels yet
+    assert f"**Training holds** for the labels to catch up with the pace ({behind} labels behind)" in (
+        summary_text(holding, None, labelled=0)
+    )
+
+
 def test_agreement_and_disagreement_appear_only_after_a_choice(
     tmp_path: Path, segments: list[Segment]
 ) -> None:
