@@ -1,0 +1,56 @@
+"""Headless runs whose scripted teacher works through the queue as a person does.
+
+    .venv/bin/python bench/queued_teacher.py --per-look 1 -- RUNE EXPERIMENT OPTIONS
+
+`rune experiment` with one change: each cell's teacher answers at most `--per-look` waiting pairs
+each time the loop looks for labels (every 50 env steps on the continuous schedule), instead of
+every waiting pair at once. With `--per-look 1` it gives a label every 50 steps, about the pace
+of `rune serve`'s default run (190 pairs over 9.5k steps), so the queue stays between its marks
+and each pair waits there for 4-10 labels, as it does for a person in the browser: pairs chosen
+by an older reward model from older episodes, asked several at a time. The instant teacher asks
+and answers about one pair a look.
+
+The grid's options, summary and resumption are `rune experiment`'s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+
+import numpy as np
+import tyro
+
+from rune.config import TrainConfig
+from rune.experiment import ExperimentConfig, experiment_main
+from rune.store import Store
+from teachers import make_teacher
+from teachers.scripted import run_labeller
+
+
+def queued_labeller(config: TrainConfig, store: Store, run_id: str, per_look: int):  # type: ignore[no-untyped-def]
+    """`labeller_for`'s teacher, answering at most `per_look` waiting pairs a call."""
+    teacher = make_teacher(
+        config.teacher.name,
+        rng=np.random.default_rng(config.seed + 4),
+        episode_length=config.max_episode_steps,
+        **config.teacher.overrides(),
+    )
+    return lambda: run_labeller(
+        store, run_id, teacher, holder=f"teacher:{config.teacher.name}", max_labels=per_look
+    )
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--per-look", type=int, default=1, help="most pairs answered each look")
+    parser.add_argument("experiment", nargs=argparse.REMAINDER, help="rune experiment's options, after --")
+    args = parser.parse_args()
+    options = args.experiment[1:] if args.experiment[:1] == ["--"] else args.experiment
+    config = tyro.cli(ExperimentConfig, args=options)
+    return experiment_main(config, functools.partial(queued_labeller, per_look=args.per_look))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
