@@ -224,21 +224,20 @@ def _rate_after_budget(path: Path, budget: int) -> float:
     return (last - first) / training if training > 0 else float("nan")
 
 
+def _logged(path: Path, name: str) -> list[tuple[int, float]]:
+    """(step, value) of every point logged under `name` in a metrics.csv, by step."""
+    with path.open() as f:
+        return sorted((int(r["step"]), float(r["value"])) for r in csv.DictReader(f) if r["name"] == name)
+
+
 def _last(path: Path, name: str) -> float:
     """The last value logged under `name` (0 if none was)."""
-    with path.open() as f:
-        values = [(int(r["step"]), float(r["value"])) for r in csv.DictReader(f) if r["name"] == name]
-    return max(values)[1] if values else 0.0
+    values = _logged(path, name)
+    return values[-1][1] if values else 0.0
 
 
 def _evaluations(path: Path) -> list[tuple[int, float]]:
-    with path.open() as f:
-        rows = [
-            (int(r["step"]), float(r["value"]))
-            for r in csv.DictReader(f)
-            if r["name"] == metrics.EVAL_SUCCESS
-        ]
-    return sorted(rows)
+    return _logged(path, metrics.EVAL_SUCCESS)
 
 
 def _write_labels(out: Path, rows: list[tuple[int, str, float, float]]) -> None:

@@ -19,27 +19,10 @@ import argparse
 import functools
 import sys
 
-import numpy as np
 import tyro
 
-from rune.config import TrainConfig
 from rune.experiment import ExperimentConfig, experiment_main
-from rune.store import Store
-from teachers import make_teacher
-from teachers.scripted import run_labeller
-
-
-def queued_labeller(config: TrainConfig, store: Store, run_id: str, per_look: int):  # type: ignore[no-untyped-def]
-    """`labeller_for`'s teacher, answering at most `per_look` waiting pairs a call."""
-    teacher = make_teacher(
-        config.teacher.name,
-        rng=np.random.default_rng(config.seed + 4),
-        episode_length=config.max_episode_steps,
-        **config.teacher.overrides(),
-    )
-    return lambda: run_labeller(
-        store, run_id, teacher, holder=f"teacher:{config.teacher.name}", max_labels=per_look
-    )
+from teachers import labeller_for
 
 
 def main() -> int:
@@ -49,7 +32,7 @@ def main() -> int:
     args = parser.parse_args()
     options = args.experiment[1:] if args.experiment[:1] == ["--"] else args.experiment
     config = tyro.cli(ExperimentConfig, args=options)
-    return experiment_main(config, functools.partial(queued_labeller, per_look=args.per_look))
+    return experiment_main(config, functools.partial(labeller_for, most=args.per_look))
 
 
 if __name__ == "__main__":

@@ -65,12 +65,14 @@ def crowd_teachers(config: TrainConfig) -> list[Teacher]:
     return teachers
 
 
-def labeller_for(config: TrainConfig, store: Store, run_id: str) -> Labeller | None:
-    """A labeller answering every pending query of the run with the configured teacher, or the
-    `--crowd` sharing them (None: people)."""
+def labeller_for(config: TrainConfig, store: Store, run_id: str, most: int | None = None) -> Labeller | None:
+    """A labeller answering every pending query of the run with the configured teacher (at most
+    `most` of them a call, if given), or the `--crowd` sharing them (None: people)."""
     if config.teacher.human:
         return None
     check_teacher(config)
+    if config.crowd and most is not None:
+        raise ConfigError("answering a few pending queries a call is for one teacher: leave out --crowd")
     if config.crowd:
         teachers = crowd_teachers(config)
         order = np.random.default_rng([config.seed + 4, 0])
@@ -82,4 +84,4 @@ def labeller_for(config: TrainConfig, store: Store, run_id: str) -> Labeller | N
         episode_length=config.max_episode_steps,
         **config.teacher.overrides(),
     )
-    return lambda: run_labeller(store, run_id, teacher, holder=f"teacher:{name}")
+    return lambda: run_labeller(store, run_id, teacher, holder=f"teacher:{name}", max_labels=most)

@@ -17,8 +17,7 @@ from rune.sac import SACConfig
 from rune.schedule import Schedule
 from rune.store import Store
 from rune.train import TRAINERS, Trainer, run_training
-from teachers import labeller_for, make_teacher
-from teachers.scripted import run_labeller
+from teachers import labeller_for
 
 PACED = Schedule(
     first_session=5000, interval=2500, steps=30_000, budget=200, session_size=50, kind="continuous",
@@ -198,12 +197,12 @@ def slow_labeller(most: int | None = None):  # type: ignore[no-untyped-def]
     and every poll while training holds), so slower than TINY's pace; none after `most` labels."""
 
     def make(config: TrainConfig, store: Store, run_id: str):  # type: ignore[no-untyped-def]
-        rng = np.random.default_rng(0)
-        teacher = make_teacher("oracle", rng=rng, episode_length=config.max_episode_steps)
+        one = labeller_for(config, store, run_id, most=1)
+        assert one is not None
 
         def answer() -> None:
             if most is None or store.count_labels(run_id) < most:
-                run_labeller(store, run_id, teacher, holder="slow", max_labels=1)
+                one()
 
         return answer
 
