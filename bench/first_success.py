@@ -19,16 +19,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import re
 from collections import Counter
 from pathlib import Path
 
+from default_run_study import CELL, SOLVED  # bench/ is on the path of a bench script
+
 from rune import metrics
 from rune.experiment import FinalResult, read_metrics
-
-SOLVED = 0.9
-"""A run's final success at or above this counts as learning the task."""
-CELL = re.compile(r"[a-z-]+-f(?P<feedback>\d+)-s\d+")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +38,10 @@ class Run:
     """End step of the first training episode that solved the task, or None."""
     episodes: dict[int, bool]
     """Each training episode's end step: whether it solved the task."""
+
+    def solved_by(self, step: int) -> bool:
+        """Whether a training episode ending at or before `step` solved the task."""
+        return self.first_solved is not None and self.first_solved <= step
 
 
 def find_runs(folders: list[Path], steps: int, feedback: int) -> list[Run]:
@@ -78,13 +79,13 @@ def summary(runs: list[Run], pretrained_by: int) -> str:
         "| --- | ---: | ---: | --- |",
     ]
     for r in runs:
-        early = r.first_solved is not None and r.first_solved <= pretrained_by
         first = "never" if r.first_solved is None else str(r.first_solved)
-        lines.append(f"| {r.name} | {r.final:.2f} | {first} | {'yes' if early else 'no'} |")
+        by_then = "yes" if r.solved_by(pretrained_by) else "no"
+        lines.append(f"| {r.name} | {r.final:.2f} | {first} | {by_then} |")
     lines += ["", f"| a training episode solved the task by {pretrained_by} | runs | ended at >= 0.9 |"]
     lines.append("| --- | ---: | ---: |")
     for early in (True, False):
-        group = [r for r in runs if (r.first_solved is not None and r.first_solved <= pretrained_by) == early]
+        group = [r for r in runs if r.solved_by(pretrained_by) == early]
         lines.append(
             f"| {'yes' if early else 'no'} | {len(group)} | {sum(r.final >= SOLVED for r in group)} |"
         )
