@@ -25,6 +25,8 @@ WAIT_POLL_SECONDS = 0.2
 PSEUDO_POOL_LIMIT = 20_000
 """Most unlabelled pairs kept for `--pseudo-labels` (the newest; about 0.35 GB of MetaWorld
 segments). SURF keeps up to 500k, but its runs ask for 10k labels."""
+FEEDBACK_SEED = 7
+"""Mixed with the run's seed for the feedback's own random stream (`FeedbackLoop.rng`)."""
 
 
 class FeedbackLoop:
@@ -36,11 +38,14 @@ class FeedbackLoop:
         store: Store,
         run_id: str,
         ensemble: RewardEnsemble,
-        rng: np.random.Generator,
         labeller: Callable[[], object] | None,
     ) -> None:
         self.config, self.store, self.run_id = config, store, run_id
-        self.ensemble, self.rng, self.labeller = ensemble, rng, labeller
+        self.ensemble, self.labeller = ensemble, labeller
+        self.rng = np.random.default_rng([config.seed, FEEDBACK_SEED])
+        """Draws the candidate pairs and the reward model's minibatches, apart from the loop's own
+        stream: when labels arrive never changes the random actions, SAC's batches or pre-training,
+        so a seed's pre-training is the same run however fast its labeller answers."""
         self._segments: dict[int, Segment] = {}
         self.checks_rng = np.random.default_rng([config.seed, crowd.ESTIMATE_SEED])
         """Draws the overlap and repeat plans, apart from `rng`: checks never change which pairs

@@ -189,7 +189,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.intrinsic = _intrinsic_for(config, obs_dim, act_dim, self.device, self.reference_states)
         self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
         self.beta = ExponentialDecay(*config.bonus_weight())
-        self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, self.rng, labeller)
+        self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, labeller)
         self.metrics = MetricsLog(store, run_id, self.files.metrics)
         self.schedule = Schedule.of(config)
         self.progress = Progress(
@@ -423,6 +423,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             "intrinsic": self.intrinsic.state_dict(),
             "rng": self.rng.bit_generator.state,
             "checks_rng": self.feedback.checks_rng.bit_generator.state,
+            "feedback_rng": self.feedback.rng.bit_generator.state,
         }
 
     def load_checkpoint(self) -> None:
@@ -466,6 +467,8 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.rng.bit_generator.state = state["rng"]
         if "checks_rng" in state:  # checkpoints from before the labellers' checks have none
             self.feedback.checks_rng.bit_generator.state = state["checks_rng"]
+        if "feedback_rng" in state:  # checkpoints from before feedback drew apart go on with a fresh stream
+            self.feedback.rng.bit_generator.state = state["feedback_rng"]
         if "intrinsic" in state:  # PrefPPO checkpoints from before the shared loop have none (stateless)
             self.intrinsic.load_state_dict(state["intrinsic"])
         # Queries asked after the checkpoint are in the store: never ask them again, and in

@@ -244,3 +244,28 @@ def test_a_run_holds_for_labels_no_longer_than_hold_limit(tmp_path: Path) -> Non
     assert labels[-1] == (TINY.steps, 8)
     assert config.hold_limit <= held_seconds[-1] < config.hold_limit + 0.5
     assert phases[-1] == "done"
+
+
+def test_pre_training_is_the_same_run_however_fast_the_labels_come(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Pairs are drawn from the feedback's own random stream, so a labeller that answers at once
+    # and one that answers a pair a look make one pre-training, step for step, though they ask
+    # and answer different pairs at different steps.
+    trainers: list[Trainer] = []
+
+    def kept(*args: object) -> Trainer:
+        trainers.append(Trainer(*args))  # type: ignore[arg-type]
+        return trainers[-1]
+
+    monkeypatch.setitem(TRAINERS, "sac", kept)
+    short = dataclasses.replace(TINY, steps=700)
+    run_training(dataclasses.replace(short, run_dir=tmp_path / "instant"), labeller_for)
+    run_training(dataclasses.replace(short, run_dir=tmp_path / "slow"), slow_labeller())
+    instant, slow = (t.buffer for t in trainers)
+    ended = short.seed_steps + short.unsup_steps
+    np.testing.assert_array_equal(instant.obs[:ended], slow.obs[:ended])
+    np.testing.assert_array_equal(instant.act[:ended], slow.act[:ended])
+    labels = [dict(labels_at_evaluations(tmp_path / name)[0]) for name in ("instant", "slow")]
+    assert labels[0][700] > labels[1][700]  # the two labellers did differ
+    assert not np.array_equal(instant.act[ended : short.steps], slow.act[ended : short.steps])
