@@ -47,3 +47,18 @@ def screenshots(tmp_path_factory: pytest.TempPathFactory) -> Screenshots:
     """The session's screenshot folder under pytest's temporary folder (and the copy, if asked)."""
     copy_to = os.environ.get(SCREENSHOTS_ENV)
     return Screenshots(tmp_path_factory.mktemp("screenshots"), Path(copy_to) if copy_to else None)
+
+
+@pytest.fixture
+def trainers(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    """Every SAC trainer `run_training` builds in the test, kept (in order) to look into afterwards."""
+    from rune.train import TRAINERS, Trainer
+
+    kept: list[Trainer] = []
+
+    def keep(*args: Any) -> Trainer:
+        kept.append(Trainer(*args))
+        return kept[-1]
+
+    monkeypatch.setitem(TRAINERS, "sac", keep)
+    return kept

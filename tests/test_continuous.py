@@ -248,18 +248,11 @@ def test_a_run_holds_for_labels_no_longer_than_hold_limit(tmp_path: Path) -> Non
 
 
 def test_pre_training_is_the_same_run_however_fast_the_labels_come(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, trainers: list[Trainer]
 ) -> None:
     # Pairs are drawn from the feedback's own random stream, so a labeller that answers at once
     # and one that answers a pair a look make one pre-training, step for step, though they ask
     # and answer different pairs at different steps.
-    trainers: list[Trainer] = []
-
-    def kept(*args: object) -> Trainer:
-        trainers.append(Trainer(*args))  # type: ignore[arg-type]
-        return trainers[-1]
-
-    monkeypatch.setitem(TRAINERS, "sac", kept)
     short = dataclasses.replace(TINY, steps=700)
     run_training(dataclasses.replace(short, run_dir=tmp_path / "instant"), labeller_for)
     run_training(dataclasses.replace(short, run_dir=tmp_path / "slow"), slow_labeller())

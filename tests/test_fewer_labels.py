@@ -17,7 +17,7 @@ from rune.reward_model import PseudoLabels, RewardEnsemble, TemporalCrop, Traini
 from rune.sac import SACConfig
 from rune.schedule import Schedule, advice
 from rune.store import Store
-from rune.train import TRAINERS, Trainer, run_training
+from rune.train import Trainer, run_training
 from teachers import labeller_for
 
 
@@ -175,15 +175,8 @@ TINY = TrainConfig(
 
 
 def test_a_run_with_every_technique_keeps_pseudo_labels_out_of_the_store_and_the_export(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, trainers: list[Trainer]
 ) -> None:
-    trainers: list[Trainer] = []
-
-    def kept(*args: object) -> Trainer:
-        trainers.append(Trainer(*args))  # type: ignore[arg-type]
-        return trainers[-1]
-
-    monkeypatch.setitem(TRAINERS, "sac", kept)
     run_training(dataclasses.replace(TINY, run_dir=tmp_path / "run"), labeller_for)
     feedback: FeedbackLoop = trainers[0].feedback
     pool = feedback.unlabelled()
