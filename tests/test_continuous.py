@@ -16,7 +16,7 @@ from rune.feedback import FeedbackLoop
 from rune.sac import SACConfig
 from rune.schedule import Schedule
 from rune.store import Store
-from rune.train import TRAINERS, Trainer, run_training
+from rune.train import Trainer, run_training
 from teachers import labeller_for
 
 PACED = Schedule(
@@ -81,10 +81,9 @@ six epochs per retraining (50 * 6 / 50), as a session of the paper's schedule wo
 
 
 def test_a_continuous_run_never_waits_keeps_its_queue_and_learns_as_labels_arrive(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, trainers: list[Trainer]
 ) -> None:
     asked: list[tuple[int, int, int]] = []  # (env step, pending before, pairs asked)
-    trainers: list[Trainer] = []
     ask = FeedbackLoop.ask
 
     def watched_ask(self: FeedbackLoop, buffer, session, first, n=None):  # type: ignore[no-untyped-def]
@@ -94,12 +93,7 @@ def test_a_continuous_run_never_waits_keeps_its_queue_and_learns_as_labels_arriv
         )
         return ids
 
-    def kept(*args: object) -> Trainer:
-        trainers.append(Trainer(*args))  # type: ignore[arg-type]
-        return trainers[-1]
-
     monkeypatch.setattr(FeedbackLoop, "ask", watched_ask)
-    monkeypatch.setitem(TRAINERS, "sac", kept)
     # Holding for labels behind the pace is on, but a scripted teacher keeps the pace: it never holds.
     run_training(dataclasses.replace(TINY, run_dir=tmp_path, hold_behind=TINY.queue_min), labeller_for)
 
@@ -261,5 +255,5 @@ def test_pre_training_is_the_same_run_however_fast_the_labels_come(
     np.testing.assert_array_equal(instant.obs[:ended], slow.obs[:ended])
     np.testing.assert_array_equal(instant.act[:ended], slow.act[:ended])
     labels = [dict(labels_at_evaluations(tmp_path / name)[0]) for name in ("instant", "slow")]
-    assert labels[0][700] > labels[1][700]  # the two labellers did differ
+    assert labels[0][short.steps] > labels[1][short.steps]  # the two labellers did differ
     assert not np.array_equal(instant.act[ended : short.steps], slow.act[ended : short.steps])
