@@ -215,6 +215,10 @@ class TrainConfig:
     `--ppo.rho`)."""
     knn_k: int = 5
     """k of the k-NN state-entropy reward (pre-training and the statent baseline)."""
+    entropy_dims: tuple[int, ...] = ()
+    """Observation entries pre-training's state entropy is measured over (default: all of them).
+    MetaWorld's first object's position is entries 4 5 6; an entropy over it rewards moving the
+    object rather than the arm."""
     eval_every: int = 10_000
     """Environment steps between evaluations."""
     eval_episodes: int = 10
@@ -335,6 +339,10 @@ def validate(config: TrainConfig) -> None:
     for name, value in counts.items():
         if value < 0:
             raise ConfigError(f"--{name} must not be negative, got {value}")
+    dims = config.entropy_dims
+    if any(d < 0 for d in dims) or len(set(dims)) < len(dims):
+        shown = " ".join(map(str, dims))
+        raise ConfigError(f"--entropy-dims must be distinct entries, each 0 or more, got {shown}")
     if config.schedule == "continuous":
         _validate_continuous(config)
     _validate_fewer_labels(config)

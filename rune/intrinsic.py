@@ -18,7 +18,7 @@ stored states divided by a running std, is `StateEntropyReward`, built from `knn
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Literal, Protocol
 
 import torch
@@ -193,6 +193,7 @@ class StateEntropyReward:
         chunk_size: int = 4096,
         eps: float = 1e-8,
         device: torch.device | None = None,
+        dims: Sequence[int] = (),
     ) -> None:
         """
         Args:
@@ -202,7 +203,9 @@ class StateEntropyReward:
             chunk_size: Reference rows compared at once (see `knn_distance`).
             eps: Floor of the std in the division.
             device: Where the states are, and so the running statistics.
+            dims: The state entries the distance is measured over; empty: all of them.
         """
+        self.dims = torch.tensor(dims, dtype=torch.long, device=device) if dims else None
         self.k = k
         self.exclude_self = exclude_self
         self.chunk_size = chunk_size
@@ -211,6 +214,8 @@ class StateEntropyReward:
 
     def __call__(self, states: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
         """Normalised reward of each state, (N,), for `states` (N, D) and `reference` (M, D)."""
+        if self.dims is not None:
+            states, reference = states[:, self.dims], reference[:, self.dims]
         distance = knn_distance(states, reference, self.k, self.exclude_self, self.chunk_size)
         self.stats.update(distance)
         return distance / self.stats.std.clamp_min(self.eps).to(distance)

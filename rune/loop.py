@@ -25,7 +25,7 @@ import torch
 from rune import metrics
 from rune.buffer import BufferSpec, ReplayBuffer
 from rune.collect import Collector, EvalStats, Policy, evaluate
-from rune.config import TrainConfig, one_line
+from rune.config import ConfigError, TrainConfig, one_line
 from rune.epic import Coverage, coverage_from_random_policy, epic_distance_to_true
 from rune.families import open_task
 from rune.feedback import FeedbackLoop, reward_metrics
@@ -187,7 +187,12 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             generator=torch.Generator().manual_seed(config.seed + 2),
         )
         self.intrinsic = _intrinsic_for(config, obs_dim, act_dim, self.device, self.reference_states)
-        self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device)
+        if any(d >= obs_dim for d in config.entropy_dims):
+            raise ConfigError(
+                f"--entropy-dims {' '.join(map(str, config.entropy_dims))}: {config.task}'s observations "
+                f"have {obs_dim} entries, numbered 0-{obs_dim - 1}"
+            )
+        self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device, dims=config.entropy_dims)
         self.beta = ExponentialDecay(*config.bonus_weight())
         self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, labeller)
         self.metrics = MetricsLog(store, run_id, self.files.metrics)

@@ -171,6 +171,18 @@ def test_state_entropy_reward_divides_by_the_std_of_all_distances_so_far() -> No
     torch.testing.assert_close(resumed(reference[:9], reference), reward(reference[:9], reference))
 
 
+def test_state_entropy_over_some_entries_ignores_the_others() -> None:
+    g = torch.Generator().manual_seed(1)
+    reference = torch.randn(200, 6, generator=g, dtype=torch.float64)
+    noisy = reference.clone()
+    noisy[:, [0, 2, 5]] += 10 * torch.randn(200, 3, generator=g, dtype=torch.float64)
+    some = StateEntropyReward(k=5, dims=(1, 3, 4))(noisy[:30], noisy)
+    alone = StateEntropyReward(k=5)(reference[:30, [1, 3, 4]], reference[:, [1, 3, 4]])
+    torch.testing.assert_close(some, alone)
+    everything = StateEntropyReward(k=5)(noisy[:30], noisy)
+    assert not torch.allclose(some, everything)
+
+
 def test_disagreement_is_the_variance_across_members() -> None:
     batch = _batch(2, size=16)
     bonus = DisagreementBonus(OBS_DIM, ACT_DIM, CPU, torch.Generator().manual_seed(0), n_models=3, **SMALL)

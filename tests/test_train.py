@@ -87,6 +87,8 @@ def test_killed_run_resumes_without_losing_or_repeating_a_label(tmp_path: Path) 
         (["--task", "door-clsoe-v3"], "door-close-v3"),
         (["--session-size", "0"], "--session-size must be positive"),
         (["--teacher", "human"], "rune serve"),
+        (["--entropy-dims", "4", "4"], "--entropy-dims must be distinct"),
+        (["--entropy-dims", "4", "39"], "have 39 entries, numbered 0-38"),
     ],
 )
 def test_bad_options_get_one_line_errors(tmp_path: Path, args: list[str], message: str) -> None:
