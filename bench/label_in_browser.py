@@ -308,12 +308,13 @@ def main() -> None:
             if kept.exists():
                 results.append(_read_result(kept))
                 print(f"seed {seed}: read back from {kept}", flush=True)
-                continue
-            results.append(run_seed(browser, out, seed, args.port, args.look, args.serve_options))
-            kept.write_text(json.dumps(dataclasses.asdict(results[-1]), indent=1) + "\n")
+            else:
+                results.append(run_seed(browser, out, seed, args.port, args.look, args.serve_options))
+                kept.write_text(json.dumps(dataclasses.asdict(results[-1]), indent=1) + "\n")
+            # Written after every seed, so a benchmark cut short still has the table of those done.
             (args.out / "summary.md").write_text(summary(results, args.look, args.serve_options))
-            print(summary(results, args.look, args.serve_options), flush=True)
         browser.close()
+    print(summary(results, args.look, args.serve_options), flush=True)
 
 
 if __name__ == "__main__":
