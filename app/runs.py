@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 from typing import get_args
 
-from rune.config import ConfigError, Method, TrainConfig, validate
+from rune.config import ConfigError, Method, TrainConfig, validate, validate_for_task
 from rune.families import FAMILIES, check_task, family_of
 from rune.render.views import task_view
 from rune.store import Store
@@ -101,6 +101,7 @@ def check_config(config: TrainConfig) -> None:
     try:
         check_task(config.task)
         validate(config)
+        validate_for_task(config)
         check_teacher(config)
     except (UnknownTaskError, ConfigError) as error:
         raise FormError(str(error)) from None

@@ -311,6 +311,23 @@ def _numbers(config: object, prefix: str = "") -> Iterator[tuple[str, float]]:
             yield flag, value
 
 
+def check_observation_entries(config: TrainConfig, obs_dim: int) -> None:
+    """Raise ConfigError if `--entropy-dims` names an entry past the task's `obs_dim` entries."""
+    if any(d >= obs_dim for d in config.entropy_dims):
+        raise ConfigError(
+            f"--entropy-dims {' '.join(map(str, config.entropy_dims))}: {config.task}'s observations "
+            f"have {obs_dim} entries, numbered 0-{obs_dim - 1}"
+        )
+
+
+def validate_for_task(config: TrainConfig) -> None:
+    """The checks that need the task itself; it is opened only when an option depends on it."""
+    if config.entropy_dims:
+        from rune.families import open_task  # the families import the tasks' libraries
+
+        check_observation_entries(config, open_task(config.task, config.seed, goals=config.goals).obs_dim)
+
+
 def validate(config: TrainConfig) -> None:
     """Reject option values that would fail later or silently do nothing."""
     for flag, value in _numbers(config):

@@ -35,7 +35,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from rune import metrics
-from rune.config import PPO_METHODS, ConfigError, Method, TrainConfig, one_line, task_folder, validate
+from rune.config import (
+    PPO_METHODS,
+    ConfigError,
+    Method,
+    TrainConfig,
+    one_line,
+    task_folder,
+    validate,
+    validate_for_task,
+)
 from rune.presets import apply_preset
 from rune.rundir import METRICS_CSV, RunDir, RunState
 from rune.store import StoreError
@@ -657,9 +666,13 @@ def _check(config: ExperimentConfig) -> None:
     if not cells:
         raise ConfigError("the grid is empty: give at least one task, algo, method, variant, budget and seed")
     notes = set()
+    checked = set()
     for cell in cells:
         run = cell_config(config, cell, resume=False)
         validate(run)
+        if run.task not in checked:  # each task opened once: its cells share the options checked
+            validate_for_task(run)
+            checked.add(run.task)
         notes.update(apply_preset(run)[1])  # the preset already applied: what the base changed
     for note in sorted(notes):
         print(f"rune experiment: note: {note}", file=sys.stderr)

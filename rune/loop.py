@@ -25,7 +25,7 @@ import torch
 from rune import metrics
 from rune.buffer import BufferSpec, ReplayBuffer
 from rune.collect import Collector, EvalStats, Policy, evaluate
-from rune.config import ConfigError, TrainConfig, one_line
+from rune.config import TrainConfig, check_observation_entries, one_line
 from rune.epic import Coverage, coverage_from_random_policy, epic_distance_to_true
 from rune.families import open_task
 from rune.feedback import FeedbackLoop, reward_metrics
@@ -187,11 +187,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             generator=torch.Generator().manual_seed(config.seed + 2),
         )
         self.intrinsic = _intrinsic_for(config, obs_dim, act_dim, self.device, self.reference_states)
-        if any(d >= obs_dim for d in config.entropy_dims):
-            raise ConfigError(
-                f"--entropy-dims {' '.join(map(str, config.entropy_dims))}: {config.task}'s observations "
-                f"have {obs_dim} entries, numbered 0-{obs_dim - 1}"
-            )
+        check_observation_entries(config, obs_dim)
         self.state_entropy = StateEntropyReward(k=config.knn_k, device=self.device, dims=config.entropy_dims)
         self.beta = ExponentialDecay(*config.bonus_weight())
         self.feedback = FeedbackLoop(config, store, run_id, self.ensemble, labeller)

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 import torch
 
 from rune import metrics
-from rune.config import ConfigError, TrainConfig, one_line, validate
+from rune.config import ConfigError, TrainConfig, one_line, validate, validate_for_task
 from rune.families import check_task
 from rune.loop import (
     EVAL_CLIP_EVENT,
@@ -216,6 +216,7 @@ def run_training(
     """
     check_task(config.task)
     validate(config)
+    validate_for_task(config)
     for note in advice(config):
         print(f"rune: note: {note}", file=sys.stderr)
     run_dir = config.resolved_run_dir()

@@ -344,6 +344,10 @@ def test_serve_options_are_checked_before_anything_starts(tmp_path: Path, segmen
         prepare(ServeConfig(train=TrainConfig(run_dir=run_dir, resume=True)))
     with pytest.raises(FormError, match="--port"):
         prepare(ServeConfig(port=70000, train=TrainConfig(run_dir=run_dir)))
+    past_the_end = ServeConfig(train=TrainConfig(run_dir=run_dir, entropy_dims=(4, 39)))
+    with pytest.raises(FormError, match="door-close-v3's observations have 39 entries, numbered 0-38"):
+        prepare(past_the_end)
+    assert serve_main(past_the_end) == 2 and not run_dir.exists()
     make_run(run_dir, segments, queries=1, feedback=77)
     with pytest.raises(FormError, match="already holds a run: add --resume"):
         prepare(ServeConfig(train=TrainConfig(run_dir=run_dir)))
@@ -371,7 +375,7 @@ def test_serve_refuses_a_file_as_its_run_directory_and_leaves_it_alone(
 
 
 def test_a_stored_config_rebuilds_the_same_train_config(tmp_path: Path) -> None:
-    config = TrainConfig(task="reach-v3", feedback=40, run_dir=tmp_path / "r")
+    config = TrainConfig(task="reach-v3", feedback=40, run_dir=tmp_path / "r", entropy_dims=(4, 5, 6))
     stored = json.loads(json.dumps(dataclasses.asdict(config), default=str))
     stored["from_a_newer_version"] = 1
     assert config_from_stored(stored, tmp_path / "r") == config
