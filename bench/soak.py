@@ -96,6 +96,10 @@ class SoakConfig:
     """Seeds the tabs' choices and timing and the rollout."""
     page_seconds: float = 3.0
     """Target: a new operator page usable within this after each phase."""
+    page_over_baseline: float | None = None
+    """Target, if set: a new operator page after each phase within this many times the first one
+    (measured before the first phase, in the same run), so that cores shared with other work slow
+    both alike."""
     memory_mb: float = 50.0
     """Target: the server's memory within this of where it was before the first phase."""
     phase_timeout: float = 300.0
@@ -166,6 +170,12 @@ class SoakResult:
         for phase in self.phases:
             if phase.page_seconds > config.page_seconds:
                 found.append(f"after {phase.name}: a new operator page took {phase.page_seconds:.1f} s")
+            ratio = phase.page_seconds / max(self.baseline_page_seconds, 1e-9)
+            if config.page_over_baseline is not None and ratio > config.page_over_baseline:
+                found.append(
+                    f"after {phase.name}: a new operator page took {phase.page_seconds:.1f} s,"
+                    f" {ratio:.1f} times the first one ({self.baseline_page_seconds:.1f} s)"
+                )
             if phase.rss_mb - self.first_rss_mb > config.memory_mb:
                 found.append(f"after {phase.name}: server memory {phase.rss_mb - self.first_rss_mb:+.0f} MB")
             if phase.name == "churn" and phase.grown_mb > config.churn_mb:
