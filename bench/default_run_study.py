@@ -18,9 +18,10 @@ seeds end at >= 0.9. Then one of the two declared rules, for the arms in `--arms
   cannot change it;
 - `claim`: where an arm holds both `pebble` and `rune` cells at a budget, RUNE is ahead only where
   every RUNE seed ends above every PEBBLE seed; and each later arm's RUNE runs at 200 labels (the
-  `mistake` teacher's) are read against the first arm's the same way.
+  `mistake` teacher's) are read against the first arm's the same way;
+- `none`: the table alone, for arms read by rules of their own (experiments/default-run/README.md).
 
-Writes OUT/RULE.md and prints it.
+Writes OUT/RULE.md and prints it; `none` only prints.
 """
 
 from __future__ import annotations
@@ -206,6 +207,8 @@ def summary(out: Path, arm_names: list[str], steps: int, seeds: int, rule: str =
                 f" | {_each(runs, 'entropy', '.1f')}"
                 f" | {_each(runs, 'minutes', '.1f')} |"
             )
+    if rule == "none":
+        return "\n".join(lines) + "\n"
     if rule == "study":
         return "\n".join([*lines, "", study_rule(arms, seeds)]) + "\n"
     for name, cells in arms.items():
@@ -245,14 +248,18 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=30_000, help="the runs' length in env steps")
     parser.add_argument("--seeds", type=int, default=3, help="finished seeds an arm needs for the rule")
     parser.add_argument(
-        "--rule", choices=("study", "claim"), default="study", help="the study's rule, or the paper claim's"
+        "--rule",
+        choices=("study", "claim", "none"),
+        default="study",
+        help="the study's rule, the paper claim's, or none (the table alone)",
     )
     args = parser.parse_args()
     missing = [arm for arm in args.arms if not (args.out / arm).is_dir()]
     if missing:
         raise SystemExit(f"default_run_study: no folder {args.out / missing[0]}: run that arm first (README)")
     text = summary(args.out, args.arms, args.steps, args.seeds, args.rule)
-    (args.out / f"{args.rule}.md").write_text(text)
+    if args.rule != "none":
+        (args.out / f"{args.rule}.md").write_text(text)
     print(text, end="")
 
 
