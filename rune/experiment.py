@@ -27,6 +27,7 @@ import importlib.util
 import multiprocessing
 import os
 import shutil
+import signal
 import sys
 import threading
 import time
@@ -50,6 +51,8 @@ from rune.rundir import METRICS_CSV, RunDir, RunState
 from rune.store import StoreError
 
 if TYPE_CHECKING:
+    from multiprocessing.synchronize import Event as EventType
+
     from rune.train import LabellerFactory
 
 Algo = Literal["sac", "ppo"]
@@ -222,15 +225,29 @@ def cell_state(run_dir: Path) -> RunState:
 
 
 ORPHAN_POLL_SECONDS = 1.0
-"""How often a local worker checks that the `rune experiment` that started it is still there."""
+"""How often a local worker checks that the `rune experiment` that started it is still there, and
+that it has not asked its workers to stop."""
+
+_stopping: EventType | None = None
+"""Set by the grid's process when it is interrupted (`run_local`); None outside its workers."""
+
+
+def _start_worker(stopping: EventType) -> None:
+    """A local worker's start. Ctrl-C reaches every process of the terminal's group, workers too;
+    they leave it to the grid's process, which asks them to stop through `stopping`, so that each
+    checkpoints between two steps rather than dying wherever the interrupt finds it."""
+    global _stopping
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _stopping = stopping
 
 
 def train_cell(config: TrainConfig, labeller_factory: LabellerFactory) -> Outcome:
     """Train one cell to the end in this process (the function workers run).
 
     A worker outlives its parent when that is killed (a signal reaches the parent alone), and would
-    train on unseen, holding its run's lock. So it watches its parent, and once that is gone it
-    checkpoints between two steps and stops: the cell resumes when the grid is run again.
+    train on unseen, holding its run's lock. So it watches its parent, and once that is gone, or
+    has asked its workers to stop (it was interrupted), it checkpoints between two steps and
+    stops: the cell resumes when the grid is run again.
     """
     from rune.train import Stopped, StopSignal, run_training
 
@@ -239,7 +256,7 @@ def train_cell(config: TrainConfig, labeller_factory: LabellerFactory) -> Outcom
 
     def watch() -> None:
         while not stop.wait(ORPHAN_POLL_SECONDS):
-            if os.getppid() != parent:
+            if os.getppid() != parent or (_stopping is not None and _stopping.is_set()):
                 stop.set()
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
@@ -261,9 +278,15 @@ Report = Callable[[TrainConfig, Outcome], None]
 def run_local(
     configs: Sequence[TrainConfig], workers: int, report: Report, labeller_factory: LabellerFactory
 ) -> None:
-    """Train `configs` in `workers` spawned processes, a fresh process per cell."""
+    """Train `configs` in `workers` spawned processes, a fresh process per cell.
+
+    Interrupted (Ctrl-C, or SIGINT to this process alone), it asks the running cells to stop, and
+    returns once each has checkpointed; the cells not yet started do not start."""
     context = multiprocessing.get_context("spawn")
-    pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, max_tasks_per_child=1)
+    stopping = context.Event()
+    pool = concurrent.futures.ProcessPoolExecutor(
+        workers, mp_context=context, max_tasks_per_child=1, initializer=_start_worker, initargs=(stopping,)
+    )
     try:
         futures = {pool.submit(train_cell, c, labeller_factory): c for c in configs}
         for future in concurrent.futures.as_completed(futures):
@@ -272,8 +295,11 @@ def run_local(
             except Exception as error:  # the worker process died (killed, out of memory)
                 outcome = Outcome(one_line(error), float("nan"))
             report(futures[future], outcome)
+    except KeyboardInterrupt:
+        stopping.set()
+        print("rune experiment: stopping: each running cell checkpoints first", file=sys.stderr, flush=True)
+        raise
     finally:
-        # On an interrupt, cells not yet started must not start: they resume next time.
         pool.shutdown(wait=True, cancel_futures=True)
 
 

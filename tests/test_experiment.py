@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -234,36 +235,74 @@ def test_a_run_no_ray_node_can_hold_is_refused_rather_than_left_pending() -> Non
         check_fits({"CPU": 1.0, "GPU": 1.0}, [{"CPU": 2.0}])
 
 
-def test_a_killed_grid_leaves_no_worker_training_and_its_cell_resumes(tmp_path: Path) -> None:
-    # A signal reaches the grid's process alone: its worker must notice, checkpoint and stop
-    # rather than train on, unseen, with the run's lock.
-    grid_args = [
-        "experiment", "--out", str(tmp_path), "--tasks", "reach-v3", "--methods", "pebble", "--feedback",
-        "15", "--seeds", "0", "--workers", "1", "--base.steps", "20000", "--base.seed-steps", "64",
-        "--base.unsup-steps", "136", "--base.session-interval", "100", "--base.session-size", "5",
-        "--base.segment-length", "10", "--base.max-episode-steps", "50", "--base.eval-every", "10000",
-        "--base.eval-episodes", "1", "--base.checkpoint-every", "200", "--base.ensemble-size", "2",
-        "--base.epic-samples", "0", "--base.threads", "1", "--base.sac.hidden", "32",
-        "--base.sac.batch-size", "64",
-    ]  # fmt: skip
+KILL_GRID = [
+    "experiment", "--tasks", "reach-v3", "--methods", "pebble", "--feedback", "15", "--seeds", "0",
+    "--workers", "1", "--base.steps", "20000", "--base.seed-steps", "64", "--base.unsup-steps", "136",
+    "--base.session-interval", "100", "--base.session-size", "5", "--base.segment-length", "10",
+    "--base.max-episode-steps", "50", "--base.eval-every", "10000", "--base.eval-episodes", "1",
+    "--base.checkpoint-every", "200", "--base.ensemble-size", "2", "--base.epic-samples", "0",
+    "--base.threads", "1", "--base.sac.hidden", "32", "--base.sac.batch-size", "64",
+]  # fmt: skip
+"""A grid of one cell far longer than a test: it is only ever stopped."""
+
+
+def _start_grid(out: Path) -> tuple[subprocess.Popen[str], Path, int]:
+    """The grid, in a process group of its own (as a terminal runs it), once its cell has
+    checkpointed: the process, the cell's directory and its worker's pid."""
     grid_process = subprocess.Popen(
-        [sys.executable, "-m", "app", *grid_args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        [sys.executable, "-m", "app", *KILL_GRID, "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        # A shell's background job ignores SIGINT, and its children inherit that.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
-    run_dir = tmp_path / "reach-v3" / "pebble-f15-s0"
+    run_dir = out / "reach-v3" / "pebble-f15-s0"
     deadline = time.monotonic() + 120
     while not (run_dir / "checkpoint.pt").exists():
         assert time.monotonic() < deadline and grid_process.poll() is None, "the cell never checkpointed"
         time.sleep(0.2)
-    worker = int((run_dir / "trainer.lock").read_text())
-    grid_process.kill()
-    grid_process.wait()
+    return grid_process, run_dir, int((run_dir / "trainer.lock").read_text())
+
+
+def _stops_with_a_checkpoint(worker: int, run_dir: Path) -> None:
     deadline = time.monotonic() + 30
     while _alive(worker):
-        assert time.monotonic() < deadline, "the worker trains on after its grid was killed"
+        assert time.monotonic() < deadline, "the worker trains on after its grid was stopped"
         time.sleep(0.2)
     assert cell_state(run_dir) == "resume"
     with Store.open(run_dir) as store:
         assert store.runs()[0].status == "paused"
+
+
+def test_a_killed_grid_leaves_no_worker_training_and_its_cell_resumes(tmp_path: Path) -> None:
+    # A signal reaches the grid's process alone: its worker must notice, checkpoint and stop
+    # rather than train on, unseen, with the run's lock.
+    grid_process, run_dir, worker = _start_grid(tmp_path)
+    grid_process.kill()
+    grid_process.wait()
+    _stops_with_a_checkpoint(worker, run_dir)
+
+
+@pytest.mark.parametrize("to", ["grid", "group"])
+def test_an_interrupted_grid_stops_its_cells_with_a_checkpoint_and_says_how_to_go_on(
+    tmp_path: Path, to: str
+) -> None:
+    # `kill -INT` reaches the grid's process alone; Ctrl-C in a terminal reaches the whole group,
+    # the worker too. Either way the grid returns once its cell has checkpointed, not when it ends.
+    grid_process, run_dir, worker = _start_grid(tmp_path)
+    if to == "grid":
+        grid_process.send_signal(signal.SIGINT)
+    else:
+        os.killpg(grid_process.pid, signal.SIGINT)
+    try:
+        _, err = grid_process.communicate(timeout=60)
+    finally:
+        grid_process.kill()
+    assert grid_process.returncode == 130, err
+    assert "run the same command again to continue" in err and "Traceback" not in err, err
+    _stops_with_a_checkpoint(worker, run_dir)
 
 
 def _alive(pid: int) -> bool:
