@@ -246,18 +246,20 @@ KILL_GRID = [
 """A grid of one cell far longer than a test: it is only ever stopped."""
 
 
-def _start_grid(out: Path) -> tuple[subprocess.Popen[str], Path, int]:
+def _start_grid(out: Path) -> tuple[subprocess.Popen[bytes], Path, int]:
     """The grid, in a process group of its own (as a terminal runs it), once its cell has
-    checkpointed: the process, the cell's directory and its worker's pid."""
-    grid_process = subprocess.Popen(
-        [sys.executable, "-m", "app", *KILL_GRID, "--out", str(out)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-        # A shell's background job ignores SIGINT, and its children inherit that.
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
+    checkpointed: the process, the cell's directory and its worker's pid. What it and its worker
+    print goes to OUT/grid.err (a file: an unread pipe could fill and block them)."""
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "grid.err").open("wb") as err:
+        grid_process = subprocess.Popen(
+            [sys.executable, "-m", "app", *KILL_GRID, "--out", str(out)],
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            start_new_session=True,
+            # A shell's background job ignores SIGINT, and its children inherit that.
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
     run_dir = out / "reach-v3" / "pebble-f15-s0"
     deadline = time.monotonic() + 120
     while not (run_dir / "checkpoint.pt").exists():
@@ -297,9 +299,10 @@ def test_an_interrupted_grid_stops_its_cells_with_a_checkpoint_and_says_how_to_g
     else:
         os.killpg(grid_process.pid, signal.SIGINT)
     try:
-        _, err = grid_process.communicate(timeout=60)
+        grid_process.wait(timeout=60)
     finally:
         grid_process.kill()
+    err = (tmp_path / "grid.err").read_text()
     assert grid_process.returncode == 130, err
     assert "run the same command again to continue" in err and "Traceback" not in err, err
     _stops_with_a_checkpoint(worker, run_dir)
