@@ -1,9 +1,10 @@
 """Clips ahead of the labellers: background threads render queried segment pairs into the clip cache.
 
 The worker follows one run at a time. It keeps every query that a tab holds without a clip, and
-the next `prerender` pending ones in the order `Store.claim_next` hands them out, rendered in the
-cache, so that after a choice the next pair is already there. Rendering (EGL; each render thread
-opens and uses its own renderers) and encoding never run in a UI callback.
+the next `prerender` pending ones in the order `Store.claim_next` hands them out (then those held
+back until the pace opens them, `--ask-ahead`), rendered in the cache, so that after a choice the
+next pair is already there. Rendering (EGL; each render thread opens and uses its own renderers)
+and encoding never run in a UI callback.
 """
 
 from __future__ import annotations
@@ -104,7 +105,7 @@ class OpenQueries:
                 self._open[query.id] = query
         for query_id in list(self._open):
             query = self.store.get_query(query_id)
-            stale = query.status == "pending" and self._is_closed(query.session)
+            stale = query.status in ("pending", "ahead") and self._is_closed(query.session)
             if query.status == "answered" or stale:
                 del self._open[query_id]
             else:
@@ -118,10 +119,12 @@ class OpenQueries:
 
 
 def wanted(open_queries: list[Query], have: Callable[[int], bool], prerender: int) -> list[Query]:
-    """What to render next: leased queries without a clip, then the first `prerender` pending ones."""
+    """What to render next: leased queries without a clip, then the first `prerender` of the
+    pending ones and, after them, of those held back until the pace opens them (`--ask-ahead`)."""
     leased = [q for q in open_queries if q.status == "leased" and not have(q.id)]
-    pending = [q for q in open_queries if q.status == "pending"][:prerender]
-    return leased + [q for q in pending if not have(q.id)]
+    pending = [q for q in open_queries if q.status == "pending"]
+    ahead = [q for q in open_queries if q.status == "ahead"]
+    return leased + [q for q in (pending + ahead)[:prerender] if not have(q.id)]
 
 
 @dataclasses.dataclass(frozen=True)

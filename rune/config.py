@@ -164,6 +164,11 @@ class TrainConfig:
     hold_limit: float = 600.0
     """`continuous`: most wall seconds a run holds for labels, in all (`hold_behind`); past them it
     trains on without waiting."""
+    ask_ahead: int = 0
+    """`continuous`: pairs chosen (and rendered by the app) before the pace opens them, and held
+    back until it does, so that a person faster than the pace finds each pair ready the moment it
+    comes rather than waiting for it to be chosen and rendered (0: each pair is chosen when the
+    pace opens it)."""
     segment_length: int = 50
     """Steps per segment shown in a query."""
     ensemble_size: int = 3
@@ -362,6 +367,10 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(f"--entropy-dims must be distinct entries, each 0 or more, got {shown}")
     if config.schedule == "continuous":
         _validate_continuous(config)
+    elif config.ask_ahead:
+        raise ConfigError(
+            "--ask-ahead holds pairs back from the pace of --schedule continuous: add that, or leave it out"
+        )
     _validate_fewer_labels(config)
     _validate_checks(config)
     if config.algo == "sac" and config.seed_steps < config.sac.sizes.batch_size:
@@ -446,6 +455,13 @@ def _validate_continuous(config: TrainConfig) -> None:
         raise ConfigError(f"--hold-behind counts pairs: give 0 (never) or more, not {config.hold_behind}")
     if config.hold_limit < 0:
         raise ConfigError(f"--hold-limit is in seconds: give 0 or more, not {config.hold_limit}")
+    if config.ask_ahead < 0:
+        raise ConfigError(f"--ask-ahead counts pairs: give 0 (none) or more, not {config.ask_ahead}")
+    if config.ask_ahead and (config.overlap or config.repeat or config.gold):
+        raise ConfigError(
+            "--ask-ahead holds pairs back, and --overlap, --repeat and --gold plan checks of pairs as "
+            "they are asked: leave out --ask-ahead, or the checks"
+        )
     if round(config.spend_by * config.steps) <= config.seed_steps:
         raise ConfigError(
             f"--spend-by {config.spend_by} of {config.steps} steps ends before the {config.seed_steps} seed "

@@ -62,14 +62,18 @@ class FeedbackLoop:
         """Labels the run may still ask for."""
         return max(0, self.config.feedback - self.labels_used())
 
-    def ask(self, buffer: ReplayBuffer, session: int, first: bool, n: int | None = None) -> list[int]:
-        """Select `n` pairs (default: a session's) from recent episodes and put them to labellers.
+    def ask(
+        self, buffer: ReplayBuffer, session: int, first: bool, n: int | None = None, ahead: int = 0
+    ) -> list[int]:
+        """Select `n` pairs (default: a session's) from recent episodes and put them to labellers,
+        and `ahead` more to hold back until the schedule opens them (`Store.release_ahead`).
 
         The candidates number `candidate_factor` per pair asked, and never fewer than for a full
         queue of the `continuous` schedule, which often tops up a pair or two at a time.
         """
         c = self.config
         n = min(c.session_size if n is None else n, self.budget_left())
+        due, n = n, n + max(0, min(ahead, self.budget_left() - n))
         starts = buffer.segment_starts(c.segment_length, c.query_episodes())
         if n == 0 or len(starts) < 2:
             return []
@@ -88,7 +92,10 @@ class FeedbackLoop:
             ids = [self.store.add_segment(self.run_id, segment) for segment in segments]
             rows.append((ids[0], ids[1], float(score), float(mean_pref), float(disagreement)))
             true_returns.append((segments[0].true_return, segments[1].true_return))
-        query_ids = self.store.add_queries(self.run_id, session, rows)
+        # The first `due` are put to labellers now; the rest wait for the schedule to open them.
+        query_ids = self.store.add_queries(self.run_id, session, rows[:due])
+        if rows[due:]:
+            query_ids += self.store.add_queries(self.run_id, session, rows[due:], ahead=True)
         crowd.plan_checks(
             self.store, self.run_id, query_ids, true_returns, c.overlap, c.repeat, c.gold, self.checks_rng
         )

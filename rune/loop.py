@@ -336,9 +336,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.labels_remain = used < c.feedback
         if not self.labels_remain:
             self.take_the_freed_cores()
-        n = self.schedule.to_ask(p.env_step, used, self.store.pending_count(self.run_id))
-        if n > 0 and self.feedback.ask(self.buffer, p.session, first=p.sessions_trained == 0, n=n):
-            p.session += 1
+        self.top_up(used)
         if self.feedback.answer_pending():
             used = self.feedback.labels_used()
         new = used - p.labels_trained
@@ -348,6 +346,25 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             self.learned_from_session(first=True)
             p.pretrained = True
         return used
+
+    def top_up(self, used: int) -> None:
+        """`continuous`: put pairs to labellers as the queue and the pace allow, those held back
+        first; with `ask_ahead`, while the pace is what keeps the queue short, hold up to that many
+        more back, chosen now, so that the app has them rendered when the pace opens them."""
+        p, c = self.progress, self.config
+        waiting = self.store.pending_count(self.run_id)
+        n = self.schedule.to_ask(p.env_step, used, waiting)
+        ahead = more = 0
+        if c.ask_ahead:
+            released = self.store.release_ahead(self.run_id, n)
+            n, waiting = n - released, waiting + released
+            ahead = self.store.ahead_count(self.run_id)
+            if self.schedule.allowance(p.env_step) <= used + waiting + n < used + c.queue_max:
+                more = max(0, min(c.ask_ahead - ahead, c.feedback - used - waiting - n - ahead))
+        if n + more > 0 and self.feedback.ask(
+            self.buffer, p.session, first=p.sessions_trained == 0, n=n, ahead=more
+        ):
+            p.session += 1
 
     def take_the_freed_cores(self) -> None:
         """With the budget spent nothing is left to render: train on `threads_when_spent` threads."""

@@ -168,7 +168,8 @@ class Query:
     disagreement: float
     """Std over ensemble members of P[segment 1 preferred] when asked."""
     status: str
-    """`pending`, `leased` or `answered`."""
+    """`pending`, `leased` or `answered`; or `ahead`: chosen before the pace opens it, and handed
+    to nobody until it does (`--ask-ahead`)."""
 
 
 @dataclasses.dataclass(frozen=True)

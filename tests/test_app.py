@@ -427,6 +427,26 @@ def test_open_queries_follow_claim_order_and_drop_answered_and_stale_ones(tmp_pa
         assert store.session_closed("run", 1) and feed.refresh() == []
 
 
+def test_pairs_held_back_are_rendered_after_those_handed_out_and_dropped_with_their_session(
+    tmp_path: Path,
+) -> None:
+    rng = np.random.default_rng(0)
+    with Store.open(tmp_path / "run") as store:
+        store.create_run("run", {})
+        seg = [store.add_segment("run", make_segment(rng)) for _ in range(3)]
+        store.add_queries("run", 0, [NewQuery(seg[0], seg[1], 1.0)])
+        store.add_queries(
+            "run", 0, [NewQuery(seg[1], seg[2], 9.0), NewQuery(seg[0], seg[2], 5.0)], ahead=True
+        )
+        feed = OpenQueries(store, "run")
+        assert [(q.id, q.status) for q in feed.refresh()] == [(2, "ahead"), (3, "ahead"), (1, "pending")]
+        # Ready when the pace opens them: after the pairs a tab may be handed now.
+        assert [q.id for q in wanted(feed.refresh(), lambda i: False, prerender=2)] == [1, 2]
+        assert [q.id for q in wanted(feed.refresh(), lambda i: i == 1, prerender=3)] == [2, 3]
+        store.close_session("run", 0)
+        assert feed.refresh() == []
+
+
 def test_open_queries_keep_every_open_session_of_the_continuous_schedule(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     with Store.open(tmp_path / "run") as store:

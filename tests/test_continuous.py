@@ -13,6 +13,7 @@ import pytest
 from rune import metrics
 from rune.config import ConfigError, TeacherConfig, TrainConfig, validate
 from rune.feedback import FeedbackLoop
+from rune.loop import RunLoop
 from rune.sac import SACConfig
 from rune.schedule import Schedule
 from rune.store import Store
@@ -62,11 +63,18 @@ def test_to_ask_fills_the_queue_between_its_marks_within_the_pace() -> None:
         ({"spend_by": 0.01, "steps": 50_000}, "--spend-by"),
         ({"hold_behind": -1}, "--hold-behind"),
         ({"hold_limit": -1.0}, "--hold-limit"),
+        ({"ask_ahead": -1}, "--ask-ahead counts pairs"),
+        ({"ask_ahead": 2, "overlap": 0.2}, "--ask-ahead holds pairs back, and --overlap"),
     ],
 )
 def test_bad_continuous_options_name_the_flag(overrides: dict[str, object], message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         validate(TrainConfig(schedule="continuous", **overrides))  # type: ignore[arg-type]
+
+
+def test_ask_ahead_is_refused_on_the_sessions_schedule() -> None:
+    with pytest.raises(ConfigError, match=r"--ask-ahead .* --schedule continuous"):
+        validate(TrainConfig(schedule="sessions", ask_ahead=2))
 
 
 TINY = TrainConfig(
@@ -86,8 +94,9 @@ def test_a_continuous_run_never_waits_keeps_its_queue_and_learns_as_labels_arriv
     asked: list[tuple[int, int, int]] = []  # (env step, pending before, pairs asked)
     ask = FeedbackLoop.ask
 
-    def watched_ask(self: FeedbackLoop, buffer, session, first, n=None):  # type: ignore[no-untyped-def]
-        ids = ask(self, buffer, session, first, n)
+    def watched_ask(self: FeedbackLoop, buffer, session, first, n=None, ahead=0):  # type: ignore[no-untyped-def]
+        assert ahead == 0  # nothing is held back without --ask-ahead
+        ids = ask(self, buffer, session, first, n, ahead)
         asked.append(
             (trainers[0].progress.env_step, self.store.pending_count(self.run_id) - len(ids), len(ids))
         )
@@ -154,6 +163,40 @@ def test_a_continuous_run_never_waits_keeps_its_queue_and_learns_as_labels_arriv
         assert stats.prequential_accuracy == before.accuracy(data.take(np.arange(n - 7, n)))
         assert trainer.feedback.train_reward(trained=0).prequential_accuracy is None  # type: ignore[union-attr]
         assert trainer.feedback.train_reward(trained=n).prequential_accuracy is None  # type: ignore[union-attr]
+
+
+def test_pairs_asked_ahead_wait_for_the_pace_and_the_labels_keep_its_steps(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, trainers: list[Trainer]
+) -> None:
+    # The oracle answers at once, so the pace is what keeps the queue short: with --ask-ahead the
+    # run holds two pairs chosen ahead, and puts each to the oracle at the step it would have
+    # asked it without them, so the labels come at the same steps.
+    looks: list[tuple[int, int, int, int]] = []  # (env step, labels used, pairs waiting, held back)
+    top_up = RunLoop.top_up
+
+    def watched(self: RunLoop, used: int) -> None:  # type: ignore[type-arg]
+        top_up(self, used)
+        store = self.store
+        looks.append(
+            (self.progress.env_step, used, store.pending_count(self.run_id), store.ahead_count(self.run_id))
+        )
+
+    monkeypatch.setattr(RunLoop, "top_up", watched)
+    paced = dataclasses.replace(TINY, steps=900, eval_every=100)  # every label in by step 850
+    run_training(dataclasses.replace(paced, run_dir=tmp_path / "ahead", ask_ahead=2), labeller_for)
+    ahead_looks, looks[:] = list(looks), []
+    run_training(dataclasses.replace(paced, run_dir=tmp_path / "now"), labeller_for)
+
+    schedule = Schedule.of(paced)
+    for step, used, waiting, held in ahead_looks:
+        assert used + waiting <= schedule.allowance(step) and held <= 2, (step, used, waiting, held)
+    assert any(held == 2 for *_, held in ahead_looks)
+    assert all(held == 0 for *_, held in looks)
+    ahead, _, _ = labels_at_evaluations(tmp_path / "ahead")
+    now, _, _ = labels_at_evaluations(tmp_path / "now")
+    assert ahead == now and ahead[-1] == (paced.steps, paced.feedback)
+    with Store.open(tmp_path / "ahead") as store:
+        assert store.ahead_count(store.runs()[0].id) == 0
 
 
 def test_a_continuous_run_killed_midway_resumes_without_waiting_or_asking_again(tmp_path: Path) -> None:

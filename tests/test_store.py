@@ -192,6 +192,23 @@ def test_claims_follow_session_then_score_and_skip_closed_sessions(
         store.add_queries(RUN, 2, [(a, 12345, 1.0, 0.5, 0.0)])
 
 
+def test_pairs_held_back_are_neither_handed_out_nor_waiting_until_released(
+    store: Store, rng: np.random.Generator
+) -> None:
+    a, b, c = (store.add_segment(RUN, make_segment(rng)) for _ in range(3))
+    [now] = store.add_queries(RUN, 0, [(a, b, 0.5, 0.5, 0.0)])
+    low, high = store.add_queries(RUN, 0, [(b, c, 0.2, 0.5, 0.0), (a, c, 0.9, 0.5, 0.0)], ahead=True)
+    assert (store.pending_count(RUN), store.ahead_count(RUN)) == (1, 2)
+    assert store.claim_next(RUN, "tab0").id == now and store.claim_next(RUN, "tab1") is None
+    assert store.release_ahead(RUN, 1) == 1  # the best score first, as a claim would take them
+    assert store.claim_next(RUN, "tab1").id == high and store.claim_next(RUN, "tab2") is None
+    assert (store.pending_count(RUN), store.ahead_count(RUN)) == (2, 1)
+    assert store.release_ahead(RUN, 0) == 0 and store.release_ahead(RUN, -3) == 0
+    store.close_session(RUN, 0)  # a run that ends asks nothing more: nothing is left to release
+    assert store.ahead_count(RUN) == 0 and store.release_ahead(RUN, 5) == 0
+    assert store.get_query(low).status == "ahead"
+
+
 def test_a_holder_gets_its_own_lease_back_renewed(store: Store, rng: np.random.Generator) -> None:
     seed_queries(store, RUN, 3, rng)
     first = store.claim_next(RUN, "tab", lease_seconds=60)

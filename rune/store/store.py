@@ -414,16 +414,25 @@ class Store:
     # Feedback sessions and queries.
 
     def add_queries(
-        self, run_id: str, session: int, queries: Iterable[NewQuery | tuple[int, int, float, float, float]]
+        self,
+        run_id: str,
+        session: int,
+        queries: Iterable[NewQuery | tuple[int, int, float, float, float]],
+        ahead: bool = False,
     ) -> list[int]:
-        """Put segment pairs to labellers in feedback session `session`; returns the query ids."""
+        """Put segment pairs to labellers in feedback session `session`; returns the query ids.
+
+        With `ahead`, the pairs are held back (status `ahead`): nobody is handed them, and they
+        do not count as waiting, until `release_ahead` puts them to labellers.
+        """
         rows = [NewQuery(*query) for query in queries]
         now = _iso(time.time())
+        status = "ahead" if ahead else "pending"
         with self.transaction():
             self._require_run(run_id)
             self._open_session(run_id, session, now)
             try:
-                return [self._insert_query(run_id, session, row, now) for row in rows]
+                return [self._insert_query(run_id, session, row, now, status) for row in rows]
             except sqlite3.IntegrityError:
                 raise StoreError(
                     f"add_queries: a segment id of run {run_id!r} is not in {self.path}"
@@ -438,11 +447,11 @@ class Store:
         if row is not None and row["closed_at"] is not None:
             raise StoreError(f"session {session} of run {run_id!r} is closed: ask in a new session number")
 
-    def _insert_query(self, run_id: str, session: int, query: NewQuery, now: str) -> int:
+    def _insert_query(self, run_id: str, session: int, query: NewQuery, now: str, status: str) -> int:
         cursor = self._write(
             "INSERT INTO queries (run_id, session, segment0_id, segment1_id, score, mean_pref, disagreement,"
-            " status, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, 'pending', ?)",
-            [run_id, session, *query, now],
+            " status, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            [run_id, session, *query, status, now],
         )
         assert cursor.lastrowid is not None
         return cursor.lastrowid
@@ -487,7 +496,8 @@ class Store:
         """How many of the session's queries still wait for a label (pending or leased).
 
         `session=None` counts those of every open session of the run: the pairs a labeller may
-        still be shown. Checks (`rune.store.checks`) are extra questions, not counted here.
+        still be shown. Checks (`rune.store.checks`) are extra questions, and held-back queries
+        (`ahead_count`) not yet put to labellers: neither is counted here.
         """
         if session is not None:
             sql, params = (
@@ -500,9 +510,33 @@ class Store:
                 " ON s.run_id = q.run_id AND s.session = q.session WHERE q.run_id = ? AND s.closed_at IS NULL"
             )
             params = [run_id]
-        row = self._one(sql + " AND q.status != 'answered' AND q.copy_of IS NULL", params)
+        row = self._one(sql + " AND q.status IN ('pending', 'leased') AND q.copy_of IS NULL", params)
         assert row is not None
         return int(row[0])
+
+    def ahead_count(self, run_id: str) -> int:
+        """How many of the run's queries of open sessions are held back (`add_queries(ahead=True)`)."""
+        row = self._one(
+            "SELECT count(*) FROM queries q JOIN sessions s ON s.run_id = q.run_id AND s.session = q.session"
+            " WHERE q.run_id = ? AND q.status = 'ahead' AND s.closed_at IS NULL",
+            [run_id],
+        )
+        assert row is not None
+        return int(row[0])
+
+    def release_ahead(self, run_id: str, n: int) -> int:
+        """Put up to `n` held-back queries of open sessions to labellers, in the order they would be
+        handed out (earliest session, highest score); returns how many."""
+        if n <= 0:
+            return 0
+        with self.transaction():
+            return self._write(
+                "UPDATE queries SET status = 'pending' WHERE id IN (SELECT q.id FROM queries q"
+                " JOIN sessions s ON s.run_id = q.run_id AND s.session = q.session"
+                " WHERE q.run_id = ? AND q.status = 'ahead' AND s.closed_at IS NULL"
+                " ORDER BY q.session, q.score DESC, q.id LIMIT ?)",
+                [run_id, n],
+            ).rowcount
 
     # Leases.
 
