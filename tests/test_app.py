@@ -485,6 +485,30 @@ def test_clip_worker_keeps_the_next_pairs_rendered_ahead(tmp_path: Path, segment
             worker.stop()
 
 
+def test_clip_worker_renders_pairs_held_back_so_they_are_ready_when_released(
+    tmp_path: Path, segments: list[Segment]
+) -> None:
+    from app.clips import ClipWorker
+    from app.runs import ActiveRun
+
+    config = make_run(tmp_path / "run", segments, queries=1)
+    ready: list[int] = []
+    with Store.open(tmp_path / "run") as store:
+        store.add_queries("run", 0, [NewQuery(1, 3, 5.0), NewQuery(2, 3, 9.0)], ahead=True)
+        worker = ClipWorker(64, 64, prerender=3, on_ready=ready.append)
+        worker.follow(ActiveRun(config, store))
+        worker.start()
+        try:
+            wait_until(lambda: len(ready) >= 3, timeout=60)
+            assert ready == [1, 3, 2]  # the pending pair, then those held back in their claim order
+            assert store.claim_next("run", "a") is not None and store.claim_next("run", "b") is None
+            store.release_ahead("run", 1)
+            released = store.claim_next("run", "b")
+            assert released is not None and released.id == 3 and worker.clip(3) is not None
+        finally:
+            worker.stop()
+
+
 # The trainer process and its watch.
 
 
