@@ -34,8 +34,15 @@ def _labels(run_dir: Path) -> list[tuple[int, int, str]]:
 
 
 def test_tiny_run_learns_from_40_labels_and_is_deterministic(tmp_path: Path) -> None:
-    _train(tmp_path / "a")
-    _train(tmp_path / "b", "--seed", "0")
+    # The two runs go at once: each is one thread, and they share nothing but the machine. What
+    # they print goes to files (an unread pipe could fill and block one).
+    runs = []
+    for name, extra in [("a", []), ("b", ["--seed", "0"])]:
+        with (tmp_path / f"{name}.err").open("wb") as err:
+            command = [sys.executable, "-m", "app", "train", *TINY, "--run-dir", str(tmp_path / name), *extra]
+            runs.append((name, subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=err)))
+    for name, run in runs:
+        assert run.wait(timeout=600) == 0, (tmp_path / f"{name}.err").read_text()
     labels_a, labels_b = _labels(tmp_path / "a"), _labels(tmp_path / "b")
     assert len(labels_a) == 40
     assert [c for *_, c in labels_a] == [c for *_, c in labels_b]
