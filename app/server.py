@@ -142,6 +142,7 @@ class App:
         self._stores: list[Store] = []
         self._lock = threading.RLock()
         self._stopping = threading.Event()
+        self._read_now = threading.Event()  # a label was saved: read the run without waiting a tick
         self._jobs = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rune-jobs")
         self._monitor = threading.Thread(target=self._monitor_loop, name="rune-monitor", daemon=True)
         self._trainer: TrainerHandle | None = None
@@ -197,10 +198,12 @@ class App:
         `wait` returns and `failure` says why."""
         self.failure = reason
         self._stopping.set()
+        self._read_now.set()
 
     def stop(self) -> None:
         """Return every tab's lease, stop the threads, the trainer and the server, close the stores."""
         self._stopping.set()
+        self._read_now.set()
         if self._monitor.is_alive():
             self._monitor.join()
         self.clips.stop()
@@ -368,8 +371,9 @@ class App:
         gui.main_panel.set_width(MAIN_WIDTH)
         holder = f"{TAB_HOLDER}{client.client_id}-{secrets.token_hex(4)}"
         session = LabellingSession(
-            lambda: self.active, holder, self.config.lease_seconds, self.clips, self.problems
-        )
+            lambda: self.active, holder, self.config.lease_seconds, self.clips, self.problems,
+            on_label=self.read_now,
+        )  # fmt: skip
         labelling = LabellingView(client, session)
         panel = gui.add_panel()
         with panel.add_tab("Progress", viser.Icon.CHART_LINE):
@@ -409,8 +413,17 @@ class App:
 
     # The monitor.
 
+    def read_now(self) -> None:
+        """Have the monitor read the run and refresh every tab at once rather than at its next tick:
+        a label just saved then counts in what each tab says (which pairs wait, when the next comes)."""
+        self._read_now.set()
+
     def _monitor_loop(self) -> None:
-        while not self._stopping.wait(TICK_SECONDS):
+        while True:
+            self._read_now.wait(TICK_SECONDS)
+            self._read_now.clear()
+            if self._stopping.is_set():
+                return
             try:
                 self.tick()
             except StoreError as error:

@@ -143,6 +143,7 @@ class LabellingSession:
         clips: ClipSource,
         problems: ProblemLog | None = None,
         clock: Callable[[], float] = time.monotonic,
+        on_label: Callable[[], None] = lambda: None,
     ) -> None:
         """Label the run that `active` names (asked again at every `tick`) as `holder`.
 
@@ -153,10 +154,12 @@ class LabellingSession:
             clips: Where the pairs' clips come from.
             problems: Store faults are printed here, once each (default: this module's log).
             clock: Seconds, for the idle time (tests pass their own).
+            on_label: Called once each label is saved (the app then reads the run again at once).
         """
         self._active, self.holder, self.lease_seconds = active, holder, lease_seconds
         self._clips, self._clock = clips, clock
         self._problems = ProblemLog(log) if problems is None else problems
+        self._on_label = on_label
         self._run = active()
         self._snapshot = RunSnapshot(self._run.run_id, exists=False)
         self._annotator: str | None = None
@@ -344,6 +347,7 @@ class LabellingSession:
             self._problems.clear()  # the store takes writes again
             self._labelled += 1
             self._note = after_choice_text(choice, query)
+            self._on_label()
         self._advance()
 
     def _undo(self) -> None:

@@ -575,6 +575,27 @@ def test_a_restarted_app_gives_back_the_pairs_its_dead_tabs_held(
         app.stop()
 
 
+def test_a_saved_label_has_the_app_read_the_run_without_waiting_for_its_tick(
+    tmp_path: Path, segments: list[Segment], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("app.server.TICK_SECONDS", 60.0)  # no tick of its own within the test
+    config = make_run(tmp_path / "run", segments, queries=2)
+    app = App(ServeConfig(port=0, train=config), launcher=FakeLauncher())
+    app.start()
+    try:
+        app.read_now()
+        wait_until(lambda: app.snapshot.exists and app.snapshot.session_waiting == 2, timeout=10)
+        query = app.active.store.claim_next("run", "tab-1")
+        assert query is not None
+        app.active.store.submit_label(query.id, "tab-1", "left", "ada", "human", 3.0)
+        time.sleep(0.5)
+        assert app.snapshot.session_waiting == 2  # read before the label: nothing read it since
+        app.read_now()  # as a tab does once it has saved a label
+        wait_until(lambda: app.snapshot.session_waiting == 1, timeout=10)
+    finally:
+        app.stop()
+
+
 def test_a_silent_trainer_death_is_recorded_and_can_be_resumed(oracle_app: tuple[App, FakeLauncher]) -> None:
     app, launcher = oracle_app
     assert app.url.startswith("http://127.0.0.1:") and launcher.configs[0].resume is False

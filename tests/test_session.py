@@ -183,6 +183,24 @@ def test_an_answer_after_the_lease_expired_is_refused_and_nothing_is_stored(tmp_
     run.store.close()
 
 
+def test_each_saved_label_and_only_a_saved_one_tells_the_app_to_read_the_run(tmp_path: Path) -> None:
+    run = open_run(tmp_path / "run", queries=2)
+    clock, lease, saved = Clock(), 0.5, []
+    tab = LabellingSession(
+        lambda: run, "tab-1", lease, Clips(), clock=clock, on_label=lambda: saved.append(1)
+    )
+    held(tab.start("ada"))
+    clock.advance(LOOK)
+    tab.choose("left")
+    assert saved == [1]  # so the next tick need not wait: what the tab says counts this label
+    time.sleep(lease + 0.1)  # the second pair's lease runs out in the store
+    clock.advance(lease / 2)
+    update = tab.choose("right")
+    assert update is not None and update.note is not None and "not saved" in update.note
+    assert saved == [1] and len(run.store.labelled_queries(run.run_id)) == 1
+    run.store.close()
+
+
 def test_undo_gives_the_pair_back_to_the_same_tab(run: ActiveRun) -> None:
     clock = Clock()
     ada, bob = session(run, "tab-ada", clock), session(run, "tab-bob", clock)
