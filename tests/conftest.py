@@ -1,7 +1,9 @@
 """Shared test setup: off-screen rendering through EGL, small torch thread pools, and the browser
 tests' screenshots."""
 
+import dataclasses
 import os
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +14,8 @@ import pytest
 import torch
 
 torch.set_num_threads(2)
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SCREENSHOTS_ENV = "RUNE_SCREENSHOTS"
 """A folder to copy the browser tests' screenshots into, as small PNGs (the repository keeps its
@@ -62,3 +66,40 @@ def trainers(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
 
     monkeypatch.setitem(TRAINERS, "sac", keep)
     return kept
+
+
+@dataclasses.dataclass(frozen=True)
+class Ran:
+    """What a `rune` command run in the test's process left: its exit status and what it printed."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture
+def rune_cli(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> Iterator[Callable[..., Ran]]:
+    """`rune ARGS` in the test's own process: the console script's `main`, its error handling and
+    exit status included, with the repository on the path (where `module:examples...` is found) and
+    the torch thread count put back afterwards. A process of its own would spend 4-5 s of the
+    test's time importing torch, MuJoCo and viser again; tests whose point is the process (a kill,
+    a signal, two launches at once) start `python -m app` instead."""
+    from app.cli import main
+
+    monkeypatch.syspath_prepend(str(ROOT))
+    threads = torch.get_num_threads()
+
+    def run(*args: str) -> Ran:
+        capsys.readouterr()
+        try:
+            main(list(args))
+            code = 0
+        except SystemExit as end:
+            code = end.code if isinstance(end.code, int) else int(end.code is not None)
+        printed = capsys.readouterr()
+        return Ran(code, printed.out, printed.err)
+
+    yield run
+    torch.set_num_threads(threads)

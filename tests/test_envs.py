@@ -134,20 +134,21 @@ RESET_CPU_SECONDS = 2.0
 def test_every_task_resets_in_bounded_time_and_replays(task: str, goals: Goals) -> None:
     # A reset that hangs is a CPU-bound loop (a task redrawing a placement that never changes), so
     # a CPU-time alarm ends it; SIGALRM is left to pytest-timeout.
+    # Under `paper` every reset draws a new placement: 24 of them; under `mt1` a reset sets one of
+    # the 50 placements MT1 drew when the environment was made.
     previous = signal.signal(signal.SIGPROF, _too_long)
-    seeds, resets = ((0, 1), 12) if goals == "paper" else ((0,), 3)
+    resets = 24 if goals == "paper" else 3
     try:
-        for seed in seeds:
-            with MetaWorldEnv(task, seed=seed, goals=goals) as env:
-                for i in range(resets):
-                    signal.setitimer(signal.ITIMER_PROF, RESET_CPU_SECONDS)
-                    try:
-                        obs = env.reset()
-                    except _ResetTookTooLong:
-                        pytest.fail(f"{task} ({goals}, seed {seed}): reset {i + 1} did not return")
-                    finally:
-                        signal.setitimer(signal.ITIMER_PROF, 0)
-                _check_replay(env, obs, np.random.default_rng(seed))
+        with MetaWorldEnv(task, seed=0, goals=goals) as env:
+            for i in range(resets):
+                signal.setitimer(signal.ITIMER_PROF, RESET_CPU_SECONDS)
+                try:
+                    obs = env.reset()
+                except _ResetTookTooLong:
+                    pytest.fail(f"{task} ({goals}): reset {i + 1} did not return")
+                finally:
+                    signal.setitimer(signal.ITIMER_PROF, 0)
+            _check_replay(env, obs, np.random.default_rng(0))
     finally:
         signal.signal(signal.SIGPROF, previous)
 

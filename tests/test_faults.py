@@ -11,7 +11,9 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -27,12 +29,13 @@ TINY = [
 ]  # fmt: skip
 
 
-def _train(run_dir: Path, *extra: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    command = [sys.executable, "-m", "app", "train", *TINY, "--run-dir", str(run_dir), *extra]
-    return subprocess.run(command, capture_output=True, text=True, timeout=timeout)
+@pytest.fixture
+def train(rune_cli: Callable[..., Any]) -> Callable[..., Any]:
+    """`rune train` on the tiny run, in this process: what it printed and its exit status."""
+    return lambda run_dir, *extra: rune_cli("train", *TINY, "--run-dir", str(run_dir), *extra)
 
 
-def _one_line_error(result: subprocess.CompletedProcess[str], *words: str) -> None:
+def _one_line_error(result: Any, *words: str) -> None:
     assert result.returncode != 0, result.stdout
     assert "Traceback" not in result.stderr, result.stderr
     for word in words:
@@ -55,25 +58,29 @@ class _Exploit:
         return os.system, (f"touch {self.marker}",)
 
 
-def test_a_crafted_checkpoint_is_refused_without_running_its_code(tmp_path: Path) -> None:
+def test_a_crafted_checkpoint_is_refused_without_running_its_code(
+    train: Callable[..., Any], tmp_path: Path
+) -> None:
     run_dir = tmp_path / "run"
-    assert _train(run_dir, "--steps", "300").returncode == 0
+    assert train(run_dir, "--steps", "300").returncode == 0
     marker = tmp_path / "pwned"
     (run_dir / "checkpoint.pt").write_bytes(pickle.dumps({"progress": _Exploit(marker)}))
-    result = _train(run_dir, "--steps", "300", "--resume")
+    result = train(run_dir, "--steps", "300", "--resume")
     _one_line_error(result, "cannot be read", "nothing of it was run", "new --run-dir")
     assert len(result.stderr.strip().splitlines()) == 1
     assert not marker.exists()
 
 
-def test_resume_with_the_buffer_missing_says_so(tmp_path: Path) -> None:
+def test_resume_with_the_buffer_missing_says_so(train: Callable[..., Any], tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
-    assert _train(run_dir, "--steps", "300").returncode == 0
+    assert train(run_dir, "--steps", "300").returncode == 0
     (run_dir / "buffer.npz").unlink()
-    _one_line_error(_train(run_dir, "--steps", "300", "--resume"), "buffer.npz is missing")
+    _one_line_error(train(run_dir, "--steps", "300", "--resume"), "buffer.npz is missing")
 
 
-def test_a_second_trainer_on_one_run_is_refused_and_leaves_the_first_running(tmp_path: Path) -> None:
+def test_a_second_trainer_on_one_run_is_refused_and_leaves_the_first_running(
+    train: Callable[..., Any], tmp_path: Path
+) -> None:
     run_dir = tmp_path / "run"
     first = subprocess.Popen(
         [sys.executable, "-m", "app", "train", *TINY, "--steps", "100000", "--run-dir", str(run_dir)],
@@ -84,7 +91,7 @@ def test_a_second_trainer_on_one_run_is_refused_and_leaves_the_first_running(tmp
         while not (run_dir / "checkpoint.pt").exists() and time.monotonic() < deadline:
             assert first.poll() is None, first.stderr.read() if first.stderr else ""
             time.sleep(0.2)
-        second = _train(run_dir, "--resume")
+        second = train(run_dir, "--resume")
         _one_line_error(second, f"being trained by process {first.pid}")
         serve = subprocess.run(
             [sys.executable, "-m", "app", "serve", "--port", "0", "--resume", "--run-dir", str(run_dir)],
@@ -108,13 +115,15 @@ def test_run_lock_names_its_holder_and_frees_on_release(tmp_path: Path) -> None:
         pass
 
 
-def test_a_run_killed_before_its_first_checkpoint_starts_again_without_resume(tmp_path: Path) -> None:
+def test_a_run_killed_before_its_first_checkpoint_starts_again_without_resume(
+    train: Callable[..., Any], tmp_path: Path
+) -> None:
     run_dir = tmp_path / "run"
     with Store.open(run_dir) as store:  # what a kill between creating the run and checkpointing leaves
         store.create_run(run_dir.name, {})
         store.set_run_status(run_dir.name, "running")
     assert not (run_dir / "checkpoint.pt").exists()
-    result = _train(run_dir, "--steps", "300")
+    result = train(run_dir, "--steps", "300")
     assert result.returncode == 0, result.stderr
     assert _status(run_dir) == "finished"
 
@@ -148,25 +157,29 @@ def test_checkpoints_come_by_wall_time_too(tmp_path: Path) -> None:
     ],
 )
 def test_bad_numbers_get_one_line_and_create_nothing(
-    tmp_path: Path, args: list[str], words: list[str]
+    train: Callable[..., Any], tmp_path: Path, args: list[str], words: list[str]
 ) -> None:
-    _one_line_error(_train(tmp_path / "run", *args), *words)
+    _one_line_error(train(tmp_path / "run", *args), *words)
     assert not (tmp_path / "run").exists()
 
 
-def test_a_run_dir_that_is_a_file_is_refused_and_left_alone(tmp_path: Path) -> None:
+def test_a_run_dir_that_is_a_file_is_refused_and_left_alone(
+    train: Callable[..., Any], tmp_path: Path
+) -> None:
     path = tmp_path / "notes.txt"
     path.write_text("mine")
-    _one_line_error(_train(path), "is a file, not a directory")
+    _one_line_error(train(path), "is a file, not a directory")
     assert path.read_text() == "mine"
 
 
-def test_a_run_dir_nobody_may_write_is_one_line(tmp_path: Path) -> None:
-    _one_line_error(_train(Path("/proc/rune-run")), "rune train:")
+def test_a_run_dir_nobody_may_write_is_one_line(train: Callable[..., Any], tmp_path: Path) -> None:
+    _one_line_error(train(Path("/proc/rune-run")), "rune train:")
 
 
 @pytest.mark.skipif(os.geteuid() != 0 or shutil.which("mount") is None, reason="mounting a tmpfs needs root")
-def test_a_full_disk_while_training_is_one_line_and_the_run_resumes(tmp_path: Path) -> None:
+def test_a_full_disk_while_training_is_one_line_and_the_run_resumes(
+    train: Callable[..., Any], tmp_path: Path
+) -> None:
     disk = tmp_path / "small"
     disk.mkdir()
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(disk)]).returncode != 0:
@@ -175,7 +188,7 @@ def test_a_full_disk_while_training_is_one_line_and_the_run_resumes(tmp_path: Pa
         run_dir = disk / "run"
         # A checkpoint is about 3.5 MB (mostly the reward models and their Adam state), and
         # replacing one needs room for both: the first fits in 8 MB, a later one does not.
-        result = _train(run_dir, "--steps", "3000", "--checkpoint-every", "500")
+        result = train(run_dir, "--steps", "3000", "--checkpoint-every", "500")
         _one_line_error(result, "could not write the checkpoint")
         assert not list(run_dir.glob("*.tmp*"))
         checkpointed = (run_dir / "checkpoint.pt").exists()
@@ -186,7 +199,7 @@ def test_a_full_disk_while_training_is_one_line_and_the_run_resumes(tmp_path: Pa
         shutil.copytree(run_dir, moved)
     finally:
         subprocess.run(["umount", str(disk)], check=False)
-    resumed = _train(
+    resumed = train(
         moved, "--steps", "3000", "--checkpoint-every", "500", *(["--resume"] if checkpointed else [])
     )
     assert resumed.returncode == 0, resumed.stderr
@@ -195,16 +208,16 @@ def test_a_full_disk_while_training_is_one_line_and_the_run_resumes(tmp_path: Pa
         assert run.status == "finished" and store.count_labels(run.id) >= labels
 
 
-def test_fit_reward_to_an_unwritable_path_is_one_line(tmp_path: Path) -> None:
+def test_fit_reward_to_an_unwritable_path_is_one_line(
+    rune_cli: Callable[..., Any], train: Callable[..., Any], tmp_path: Path
+) -> None:
     from rune.dataset import export_dataset
 
     run_dir = tmp_path / "run"
-    assert _train(run_dir, "--steps", "450").returncode == 0  # the first session is at step 400
+    assert train(run_dir, "--steps", "450").returncode == 0  # the first session is at step 400
     export_dataset(run_dir, tmp_path / "pairs.npz")
-    result = subprocess.run(
-        [sys.executable, "-m", "app", "fit-reward", str(tmp_path / "pairs.npz"), "--epochs", "2",
-         "--out", "/proc/rune-reward.safetensors"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    result = rune_cli(
+        "fit-reward", str(tmp_path / "pairs.npz"), "--epochs", "2", "--out", "/proc/rune-reward.safetensors"
+    )
     _one_line_error(result, "rune fit-reward: error:", "/proc/rune-reward.safetensors")
     assert len(result.stderr.strip().splitlines()) == 1

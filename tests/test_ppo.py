@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -169,12 +168,9 @@ TINY_PPO = [
 """PrefPPO at toy scale: sessions at steps 200, 300, 400 and 500, five labels each."""
 
 
-def _train(run_dir: Path, *extra: str) -> subprocess.CompletedProcess[str]:
-    command = [sys.executable, "-m", "app", "train", *TINY_PPO, "--run-dir", str(run_dir), *extra]
-    return subprocess.run(command, capture_output=True, text=True, timeout=300)
-
-
-def test_prefppo_run_labels_through_the_store_and_resumes(tmp_path: Path) -> None:
+def test_prefppo_run_labels_through_the_store_and_resumes(
+    rune_cli: Callable[..., Any], tmp_path: Path
+) -> None:
     class Killed(Exception):
         pass
 
@@ -193,7 +189,7 @@ def test_prefppo_run_labels_through_the_store_and_resumes(tmp_path: Path) -> Non
     with pytest.raises(Killed):
         run_training(config, dies_in_session_2)
     torch.set_num_threads(2)  # conftest's, after the run's --threads 1
-    resumed = _train(run_dir, "--resume")  # the stored configuration: no other option needed
+    resumed = rune_cli("train", *TINY_PPO, "--run-dir", str(run_dir), "--resume")
     assert resumed.returncode == 0, resumed.stderr
     with Store.open(run_dir) as store:
         run = store.runs()[0]

@@ -8,7 +8,9 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -221,41 +223,47 @@ TINY = [
 ]  # fmt: skip
 
 
-def _rune(*args: str) -> subprocess.CompletedProcess[str]:
-    command = [sys.executable, "-m", "app", *args]
-    return subprocess.run(command, capture_output=True, text=True, check=True, timeout=300, cwd=ROOT)
+@pytest.fixture
+def rune(rune_cli: Callable[..., Any]) -> Callable[..., str]:
+    """`rune ARGS` in this process: what it printed, once it has ended well."""
+
+    def run(*args: str) -> str:
+        ran = rune_cli(*args)
+        assert ran.returncode == 0, ran.stderr
+        return ran.stdout
+
+    return run
 
 
-def test_ones_own_robot_trains_headless_exports_and_renders(tmp_path: Path) -> None:
+def test_ones_own_robot_trains_headless_exports_and_renders(rune: Callable[..., str], tmp_path: Path) -> None:
     run = tmp_path / "arm"
-    _rune("train", "--task", EXAMPLE, *TINY, "--run-dir", str(run))
+    rune("train", "--task", EXAMPLE, *TINY, "--run-dir", str(run))
     metrics = (run / "metrics.csv").read_text()
     assert "eval/success_rate" in metrics and "reward/accuracy" in metrics  # the example reports success
-    assert "wrote 20 labelled pairs" in _rune("export", str(run), "--out", str(tmp_path / "arm.npz")).stdout
+    assert "wrote 20 labelled pairs" in rune("export", str(run), "--out", str(tmp_path / "arm.npz"))
     with np.load(tmp_path / "arm.npz") as labels:
         assert labels["obs0"].shape == (20, 10, 8) and json.loads(str(labels["meta"]))["task"] == EXAMPLE
         assert np.isfinite(labels["true_return0"]).all()
-    assert (
-        "wrote query 1" in _rune("render", str(run), "--out", str(tmp_path / "q.gif"), "--query", "1").stdout
-    )
+    assert "wrote query 1" in rune("render", str(run), "--out", str(tmp_path / "q.gif"), "--query", "1")
     assert (tmp_path / "q.gif").stat().st_size > 1000
 
 
 @pytest.mark.parametrize("task", ["gym:Hopper-v5", DMC_WALKER])
-def test_a_family_without_success_trains_exports_renders_and_shows_return(task: str, tmp_path: Path) -> None:
+def test_a_family_without_success_trains_exports_renders_and_shows_return(
+    task: str, rune: Callable[..., str], tmp_path: Path
+) -> None:
     run, small = tmp_path / "run", ["--width", "64", "--height", "64"]
-    _rune("train", "--task", task, *TINY, "--run-dir", str(run))
+    rune("train", "--task", task, *TINY, "--run-dir", str(run))
     names = {line.split(",")[1] for line in (run / "metrics.csv").read_text().splitlines()[1:]}
     assert {"eval/return", "train/return", "reward/accuracy"} <= names
     assert not names & {"eval/success_rate", "train/success"}  # no success flag: return stands for it
-    _rune("export", str(run), "--out", str(tmp_path / "labels.npz"))
+    rune("export", str(run), "--out", str(tmp_path / "labels.npz"))
     with np.load(tmp_path / "labels.npz") as labels:
         assert len(labels["label"]) == 20 and json.loads(str(labels["meta"]))["task"] == task
-    assert (
-        "wrote query 1"
-        in _rune("render", str(run), "--out", str(tmp_path / "q.gif"), "--query", "1", *small).stdout
+    assert "wrote query 1" in rune(
+        "render", str(run), "--out", str(tmp_path / "q.gif"), "--query", "1", *small
     )
-    played = _rune("play", str(run), "--out", str(tmp_path / "p.gif"), "--episodes", "1", *small).stdout
+    played = rune("play", str(run), "--out", str(tmp_path / "p.gif"), "--episodes", "1", *small)
     assert "mean return" in played and "success" not in played.replace(str(tmp_path), "")
 
 

@@ -7,7 +7,9 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -22,9 +24,12 @@ TINY = [
 ]  # fmt: skip
 
 
-def _train(run_dir: Path, *extra: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    command = [sys.executable, "-m", "app", "train", *TINY, "--run-dir", str(run_dir), *extra]
-    return subprocess.run(command, capture_output=True, text=True, check=check, timeout=600)
+def _train(rune_cli: Callable[..., Any], run_dir: Path, *extra: str, check: bool = True) -> Any:
+    """`rune train` on the tiny run, in this process (the kill and the determinism check start
+    processes of their own)."""
+    result = rune_cli("train", *TINY, "--run-dir", str(run_dir), *extra)
+    assert not check or result.returncode == 0, result.stderr
+    return result
 
 
 def _labels(run_dir: Path) -> list[tuple[int, int, str]]:
@@ -54,8 +59,10 @@ def test_tiny_run_learns_from_40_labels_and_is_deterministic(tmp_path: Path) -> 
         assert [e.message for e in store.events(run.id, kind="phase")][-1] == "done"
 
 
-def test_task_reward_run_asks_for_no_labels_and_skips_pre_training(tmp_path: Path) -> None:
-    _train(tmp_path / "sac", "--method", "task-reward", "--steps", "700")
+def test_task_reward_run_asks_for_no_labels_and_skips_pre_training(
+    rune_cli: Callable[..., Any], tmp_path: Path
+) -> None:
+    _train(rune_cli, tmp_path / "sac", "--method", "task-reward", "--steps", "700")
     with Store.open(tmp_path / "sac") as store:
         run = store.runs()[0]
         assert run.status == "finished" and store.last_session(run.id) is None
@@ -64,7 +71,9 @@ def test_task_reward_run_asks_for_no_labels_and_skips_pre_training(tmp_path: Pat
     assert "eval/success_rate" in (tmp_path / "sac" / "metrics.csv").read_text()
 
 
-def test_killed_run_resumes_without_losing_or_repeating_a_label(tmp_path: Path) -> None:
+def test_killed_run_resumes_without_losing_or_repeating_a_label(
+    rune_cli: Callable[..., Any], tmp_path: Path
+) -> None:
     run_dir = tmp_path / "run"
     command = [sys.executable, "-m", "app", "train", *TINY, "--run-dir", str(run_dir)]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -79,7 +88,7 @@ def test_killed_run_resumes_without_losing_or_repeating_a_label(tmp_path: Path) 
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
     before = _labels(run_dir)
-    _train(run_dir, "--resume")
+    _train(rune_cli, run_dir, "--resume")
     after = _labels(run_dir)
     assert after[: len(before)] == before
     assert len(after) == 40 and len({query for _, query, _ in after}) == 40
@@ -98,12 +107,14 @@ def test_killed_run_resumes_without_losing_or_repeating_a_label(tmp_path: Path) 
         (["--entropy-dims", "4", "39"], "have 39 entries, numbered 0-38"),
     ],
 )
-def test_bad_options_get_one_line_errors(tmp_path: Path, args: list[str], message: str) -> None:
-    result = _train(tmp_path / "bad", *args, check=False)
+def test_bad_options_get_one_line_errors(
+    rune_cli: Callable[..., Any], tmp_path: Path, args: list[str], message: str
+) -> None:
+    result = _train(rune_cli, tmp_path / "bad", *args, check=False)
     assert result.returncode != 0
     assert message in result.stderr and "Traceback" not in result.stderr
 
 
-def test_resume_of_nothing_says_what_to_do(tmp_path: Path) -> None:
-    result = _train(tmp_path / "empty", "--resume", check=False)
+def test_resume_of_nothing_says_what_to_do(rune_cli: Callable[..., Any], tmp_path: Path) -> None:
+    result = _train(rune_cli, tmp_path / "empty", "--resume", check=False)
     assert result.returncode != 0 and "without --resume" in result.stderr and "Traceback" not in result.stderr
