@@ -70,6 +70,13 @@ _STORE_SUFFIXES = (".sqlite", ".sqlite3", ".db")
 
 _QUERY_FIELDS = tuple(field.name for field in dataclasses.fields(Query))
 _QUERY_COLUMNS = ", ".join(f"q.{name}" for name in _QUERY_FIELDS)
+_OPEN_QUERIES = (
+    "FROM queries q JOIN sessions s ON s.run_id = q.run_id AND s.session = q.session"
+    " WHERE q.run_id = ? AND s.closed_at IS NULL"
+)
+"""The queries of a run's open sessions (one parameter, the run id); more conditions go after AND."""
+_HAND_OUT_ORDER = " ORDER BY q.session, q.score DESC, q.id"
+"""The order pairs go to labellers in, and come out of being held back in (`release_ahead`)."""
 
 
 def store_path(path: str | Path) -> Path:
@@ -505,22 +512,14 @@ class Store:
                 [run_id, session],
             )
         else:
-            sql = (
-                "SELECT count(*) FROM queries q JOIN sessions s"
-                " ON s.run_id = q.run_id AND s.session = q.session WHERE q.run_id = ? AND s.closed_at IS NULL"
-            )
-            params = [run_id]
+            sql, params = f"SELECT count(*) {_OPEN_QUERIES}", [run_id]
         row = self._one(sql + " AND q.status IN ('pending', 'leased') AND q.copy_of IS NULL", params)
         assert row is not None
         return int(row[0])
 
     def ahead_count(self, run_id: str) -> int:
         """How many of the run's queries of open sessions are held back (`add_queries(ahead=True)`)."""
-        row = self._one(
-            "SELECT count(*) FROM queries q JOIN sessions s ON s.run_id = q.run_id AND s.session = q.session"
-            " WHERE q.run_id = ? AND q.status = 'ahead' AND s.closed_at IS NULL",
-            [run_id],
-        )
+        row = self._one(f"SELECT count(*) {_OPEN_QUERIES} AND q.status = 'ahead'", [run_id])
         assert row is not None
         return int(row[0])
 
@@ -531,10 +530,8 @@ class Store:
             return 0
         with self.transaction():
             return self._write(
-                "UPDATE queries SET status = 'pending' WHERE id IN (SELECT q.id FROM queries q"
-                " JOIN sessions s ON s.run_id = q.run_id AND s.session = q.session"
-                " WHERE q.run_id = ? AND q.status = 'ahead' AND s.closed_at IS NULL"
-                " ORDER BY q.session, q.score DESC, q.id LIMIT ?)",
+                f"UPDATE queries SET status = 'pending' WHERE id IN (SELECT q.id {_OPEN_QUERIES}"
+                f" AND q.status = 'ahead'{_HAND_OUT_ORDER} LIMIT ?)",
                 [run_id, n],
             ).rowcount
 
@@ -588,11 +585,9 @@ class Store:
         # A pair whose label was undone may come back to the queue after someone answered a check
         # of it: never hand it to them as if it were new.
         row = self._one(
-            "SELECT q.id FROM queries q JOIN sessions s ON s.run_id = q.run_id AND s.session = q.session"
-            " WHERE q.run_id = ? AND q.status = 'pending' AND s.closed_at IS NULL AND q.copy_of IS NULL"
+            f"SELECT q.id {_OPEN_QUERIES} AND q.status = 'pending' AND q.copy_of IS NULL"
             " AND NOT EXISTS (SELECT 1 FROM queries c JOIN labels l ON l.query_id = c.id"
-            " WHERE c.copy_of = q.id AND l.annotator = ? AND l.undone_at IS NULL)"
-            " ORDER BY q.session, q.score DESC, q.id LIMIT 1",
+            f" WHERE c.copy_of = q.id AND l.annotator = ? AND l.undone_at IS NULL){_HAND_OUT_ORDER} LIMIT 1",
             [run_id, annotator],
         )
         return None if row is None else int(row[0])
