@@ -129,8 +129,22 @@ RESET_CPU_SECONDS = 2.0
 """CPU time one reset may take here (about 5 ms is usual): beyond it, the reset is taken to hang."""
 
 
-@pytest.mark.parametrize("goals", GOALS)
-@pytest.mark.parametrize("task", task_names())
+STALE_FIRST_OBSERVATION = [
+    "dial-turn-v3", "door-lock-v3", "drawer-open-v3", "faucet-open-v3", "lever-pull-v3",
+    "window-close-v3", "window-open-v3",
+]  # fmt: skip
+"""Tasks that move a body after the hand's reset steps, so MetaWorld's own first observation is stale."""
+
+MT1_TASKS = [*STALE_FIRST_OBSERVATION, "door-close-v3", "reach-v3", "box-close-v3"]
+"""Under `mt1` a reset only sets one of 50 placements drawn by MetaWorld's own loop when the
+environment is made (1-2 s a task), the same code for every task: these cover the stale first
+observations, the default task, and the task whose `paper` redraws hung most often."""
+
+
+@pytest.mark.parametrize(
+    ("task", "goals"),
+    [*((task, "paper") for task in task_names()), *((task, "mt1") for task in MT1_TASKS)],
+)
 def test_every_task_resets_in_bounded_time_and_replays(task: str, goals: Goals) -> None:
     # A reset that hangs is a CPU-bound loop (a task redrawing a placement that never changes), so
     # a CPU-time alarm ends it; SIGALRM is left to pytest-timeout.
