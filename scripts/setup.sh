@@ -24,9 +24,12 @@ else
 fi
 
 # System libraries for off-screen rendering (EGL) and, for the browser tests, Chromium.
+# ldconfig's list is read whole first: `ldconfig -p | grep -q` stops reading at the first match,
+# and under pipefail the writer's SIGPIPE would now and then count a library as missing.
+libraries=$(ldconfig -p)
 missing=()
-ldconfig -p | grep -q 'libEGL.so.1' || missing+=(libegl1 libgl1-mesa-dri)
-ldconfig -p | grep -q 'libOSMesa' || missing+=(libosmesa6)
+grep -q 'libEGL.so.1' <<<"$libraries" || missing+=(libegl1 libgl1-mesa-dri)
+grep -q 'libOSMesa' <<<"$libraries" || missing+=(libosmesa6)
 [ "${1:-}" = "--dev" ] && ! command -v chromium >/dev/null && missing+=(chromium)
 if [ ${#missing[@]} -gt 0 ]; then
     if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
