@@ -10,8 +10,8 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 # Two pytest workers share two cores: one torch thread each, in the tests' processes and in the
-# processes they start, as each experiment run here takes. Two threads a worker oversubscribe
-# the cores, and torch's idle threads spin on the CPU the other worker needs.
+# processes they start. Two threads a worker oversubscribe the cores, and torch's idle threads
+# spin on the CPU the other worker needs.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
