@@ -18,7 +18,7 @@ from rune.sac import SACConfig
 Method = Literal["rune", "pebble", "statent", "disagreement", "icm", "task-reward"]
 """`rune`: ensemble-std bonus; `pebble`: no bonus; `statent`, `disagreement`, `icm`: the paper's
 exploration baselines; `task-reward`: SAC on the environment's own reward with no labels and no
-pre-training, the upper bound the paper's figures plot."""
+pre-training (unless `--task-reward-pretrain`), the upper bound the paper's figures plot."""
 
 ScheduleKind = Literal["sessions", "continuous"]
 """When labels are asked: in the paper's feedback sessions, or continuously ahead of people
@@ -140,6 +140,10 @@ class TrainConfig:
     unsup_steps: int = 9000
     """Steps of unsupervised pre-training on the k-NN state-entropy reward (SAC; `--algo ppo`
     reads `--ppo.unsup-steps`)."""
+    task_reward_pretrain: bool = False
+    """`task-reward`: pre-train first, as PEBBLE does (`--unsup-steps` on the state-entropy reward,
+    then fresh critics), so that a run on the task reward starts from the policy a learned-reward run
+    meets its first labels with; separates what pre-training does from what the learned reward does."""
     schedule: ScheduleKind = "sessions"
     """When labels are asked: `sessions` (the paper's: `session_size` pairs every
     `session_interval` steps, training waits for them) or `continuous` (pairs kept ready ahead of
@@ -370,6 +374,11 @@ def validate(config: TrainConfig) -> None:
     elif config.ask_ahead:
         raise ConfigError(
             "--ask-ahead holds pairs back from the pace of --schedule continuous: add that, or leave it out"
+        )
+    if config.task_reward_pretrain and (config.method != "task-reward" or config.algo != "sac"):
+        raise ConfigError(
+            "--task-reward-pretrain pre-trains SAC before its task reward: it needs --method task-reward "
+            "and --algo sac (the other methods pre-train already)"
         )
     _validate_fewer_labels(config)
     _validate_checks(config)

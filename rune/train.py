@@ -79,8 +79,7 @@ class Trainer(RunLoop[SAC]):
         if random_phase:
             self.set_phase("collecting")
         elif not self.asks_labels:
-            self.set_phase("learning")
-            self.gradient_steps(self.task_reward_step)
+            self.task_reward_steps()
         elif not self.progress.pretrained:
             self.set_phase("pre-training")
             self.gradient_steps(self.pretrain_step)
@@ -128,10 +127,29 @@ class Trainer(RunLoop[SAC]):
             return self.buffer.sample_hybrid(size, self.rng, self.device, recent, c.hybrid_replay)
         return self.buffer.sample(size, self.rng, self.device)
 
+    def task_reward_steps(self) -> None:
+        """`task-reward`'s gradient steps: on the task reward, after pre-training where
+        `--task-reward-pretrain` asks for it, its critics reset at the end as PEBBLE's are."""
+        p = self.progress
+        if self.config.task_reward_pretrain and not p.pretrained:
+            if p.env_step < self.schedule.first_session:
+                self.set_phase("pre-training")
+                self.gradient_steps(self.pretrain_step)
+                return
+            self.agent.reset_critic(self.task_reward_batch() if self.agent.resets_from_batch else None)
+            p.pretrained = True
+            for _ in range(self.config.reset_updates):
+                self.task_reward_step()
+        self.set_phase("learning")
+        self.gradient_steps(self.task_reward_step)
+
+    def task_reward_batch(self) -> Batch:
+        """A uniform minibatch with the environment's own reward."""
+        return self.buffer.sample(self.config.sac.sizes.batch_size, self.rng, self.device, task_reward=True)
+
     def task_reward_step(self) -> None:
         """SAC on the environment's own reward: the `task-reward` upper bound."""
-        batch = self.buffer.sample(self.config.sac.sizes.batch_size, self.rng, self.device, task_reward=True)
-        self.agent.update(batch)
+        self.agent.update(self.task_reward_batch())
 
     def learned_from_session(self, first: bool) -> None:
         """Relabel the whole buffer with the new ensemble; after pre-training, fresh critics."""

@@ -71,6 +71,17 @@ def test_task_reward_run_asks_for_no_labels_and_skips_pre_training(
     assert "eval/success_rate" in (tmp_path / "sac" / "metrics.csv").read_text()
 
 
+def test_task_reward_run_can_pre_train_first_as_pebble_does(
+    rune_cli: Callable[..., Any], tmp_path: Path
+) -> None:
+    _train(rune_cli, tmp_path / "sac", "--method", "task-reward", "--task-reward-pretrain", "--steps", "700")
+    with Store.open(tmp_path / "sac") as store:
+        run = store.runs()[0]
+        assert run.status == "finished" and store.last_session(run.id) is None
+        phases = [e.message for e in store.events(run.id, kind="phase")]
+    assert phases == ["collecting", "pre-training", "learning", "done"]
+
+
 def test_killed_run_resumes_without_losing_or_repeating_a_label(
     rune_cli: Callable[..., Any], tmp_path: Path
 ) -> None:
@@ -103,6 +114,7 @@ def test_killed_run_resumes_without_losing_or_repeating_a_label(
         (["--task", "door-clsoe-v3"], "door-close-v3"),
         (["--session-size", "0"], "--session-size must be positive"),
         (["--teacher", "human"], "rune serve"),
+        (["--task-reward-pretrain"], "needs --method task-reward"),
         (["--entropy-dims", "4", "4"], "--entropy-dims must be distinct"),
         (["--entropy-dims", "4", "39"], "have 39 entries, numbered 0-38"),
     ],
