@@ -73,15 +73,21 @@ with this project's `crossq` arm's sizes (256x3 actor and critics, where its def
 
 
 def make_model(algo: str, env: gym.Env, seed: int) -> Any:  # type: ignore[type-arg]
-    """SB3's model for `algo` (one of `ALGOS`) on `env`."""
+    """SB3's model for `algo` (one of `ALGOS`) on `env`, its logger writing nowhere (SB3's own
+    makes a folder in the temporary directory at every `learn`)."""
+    from stable_baselines3.common.logger import Logger
+
     if algo == "sb3-sac":
         from stable_baselines3 import SAC
 
-        return SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
-    from sb3_contrib import CrossQ
+        model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
+    else:
+        from sb3_contrib import CrossQ
 
-    sizes = {"net_arch": {"pi": [256] * 3, "qf": [256] * 3}} if algo == "sb3-crossq-256" else None
-    return CrossQ("MlpPolicy", env, policy_kwargs=sizes, seed=seed, device="cpu", verbose=0)
+        sizes = {"net_arch": {"pi": [256] * 3, "qf": [256] * 3}} if algo == "sb3-crossq-256" else None
+        model = CrossQ("MlpPolicy", env, policy_kwargs=sizes, seed=seed, device="cpu", verbose=0)
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 def finished(run_dir: Path, steps: int) -> bool:
