@@ -19,6 +19,7 @@ import numpy as np
 from rune.families import open_task
 from rune.offline import export_reward, read_reward
 from rune.policy import policy_of_run
+from rune.render.play import EVAL_SEED_OFFSET
 from rune.trained import read_trained_run
 
 
@@ -42,7 +43,8 @@ def main() -> None:
     print("| --- | ---: | ---: | --- | " + " | ".join("---:" for _ in names) + " |")
     for name, run in zip(names, runs, strict=True):
         policy = policy_of_run(run)
-        with open_task(first.task, first.seed + 10_000, first.max_episode_steps, first.goals) as env:
+        seed = first.seed + EVAL_SEED_OFFSET
+        with open_task(first.task, seed, first.max_episode_steps, first.goals) as env:
             for episode in range(args.episodes):
                 obs, observations, actions, true_return, success = env.reset(), [], [], 0.0, False
                 for _ in range(first.max_episode_steps):

@@ -429,3 +429,22 @@ def test_the_readme_examples_run(workdir: Path, monkeypatch: pytest.MonkeyPatch)
     for name in ("labels.parquet", "reward.safetensors", "fitted.safetensors", "policy.safetensors"):
         assert (workdir / name).is_file(), name
     assert clip_format((workdir / "play.mp4").read_bytes()) == "mp4"
+
+
+def test_reward_along_episodes_plays_the_runs_evaluation_and_sums_each_reward(run_dir: Path) -> None:
+    import subprocess
+    import sys
+
+    script = Path(__file__).parents[1] / "bench" / "reward_along_episodes.py"
+    result = subprocess.run(
+        [sys.executable, str(script), str(run_dir), str(run_dir), "--episodes", "1"],
+        capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    rows = [row.split(" | ") for row in result.stdout.splitlines() if row.startswith(f"| {run_dir.name} |")]
+    assert len(rows) == 2 and rows[0] == rows[1]  # one policy twice, on the same placements
+    true_return, reward, same_reward = float(rows[0][2]), float(rows[0][4]), float(rows[0][5].rstrip(" |"))
+    logged = (run_dir / "metrics.csv").read_text().splitlines()
+    evaluated = float(next(line for line in logged if ",eval/return," in line).split(",")[2])
+    assert true_return == pytest.approx(evaluated, abs=0.5)  # the run's own final evaluation episode
+    assert reward == same_reward and np.isfinite(reward)
