@@ -11,13 +11,12 @@ each run's learned reward summed over the episode are printed as a markdown tabl
 from __future__ import annotations
 
 import argparse
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from rune.families import open_task
-from rune.offline import export_reward, read_reward
+from rune.offline import ensemble_of_run
 from rune.policy import policy_of_run
 from rune.render.play import EVAL_SEED_OFFSET
 from rune.trained import read_trained_run
@@ -29,13 +28,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     args = parser.parse_args()
     runs = [read_trained_run(run_dir) for run_dir in args.runs]
+    rewards = [ensemble_of_run(run, run_dir) for run, run_dir in zip(runs, args.runs, strict=True)]
     first = runs[0].config
-    with tempfile.TemporaryDirectory() as folder:
-        rewards = []
-        for i, run_dir in enumerate(args.runs):
-            path = Path(folder) / f"reward{i}.safetensors"
-            export_reward(run_dir, path)
-            rewards.append(read_reward(path)[0])
+    seed = first.seed + EVAL_SEED_OFFSET
     names = [run_dir.name for run_dir in args.runs]
     print(f"Placements: {first.task}'s evaluation environment of seed {first.seed} ({first.goals} goals).\n")
     columns = " | ".join(f"reward of {n}" for n in names)
@@ -43,20 +38,17 @@ def main() -> None:
     print("| --- | ---: | ---: | --- | " + " | ".join("---:" for _ in names) + " |")
     for name, run in zip(names, runs, strict=True):
         policy = policy_of_run(run)
-        seed = first.seed + EVAL_SEED_OFFSET
         with open_task(first.task, seed, first.max_episode_steps, first.goals) as env:
             for episode in range(args.episodes):
-                obs, observations, actions, true_return, success = env.reset(), [], [], 0.0, False
-                for _ in range(first.max_episode_steps):
+                obs, true_return, success, done = env.reset(), 0.0, False, False
+                observations, actions = [], []
+                while not done:
                     action = policy(obs)
                     observations.append(obs)
                     actions.append(action)
                     step = env.step(action)
-                    true_return += step.reward
-                    success = success or bool(step.success)
-                    obs = step.obs
-                    if step.terminated or step.truncated:
-                        break
+                    obs, true_return, success = step.obs, true_return + step.reward, success or step.success
+                    done = step.terminated or step.truncated
                 o, a = np.asarray(observations, np.float32), np.asarray(actions, np.float32)
                 sums = [float(np.sum(reward.predict(o, a)[0])) for reward in rewards]
                 cells = " | ".join(f"{s:.1f}" for s in sums)

@@ -32,7 +32,7 @@ import tyro
 
 from rune.dataset import DatasetError, DatasetMeta, load_dataset, run_command
 from rune.reward_model import RewardEnsemble, RewardTrainStats
-from rune.trained import TrainedRunError, read_trained_run
+from rune.trained import TrainedRun, TrainedRunError, read_trained_run
 from rune.weights import WeightsFileError, check_suffix, known_fields, load_weights, save_weights
 
 REWARD_FORMAT = "rune-reward"
@@ -232,6 +232,25 @@ def _read_pt(path: Path, device: torch.device) -> tuple[RewardEnsemble, RewardFi
     return ensemble, RewardFileInfo.of(ensemble, source="pt", created_at=None)
 
 
+def ensemble_of_run(run: TrainedRun, run_dir: Path) -> RewardEnsemble:
+    """The latest reward ensemble of `run` (`read_trained_run(run_dir)`), as `export_reward` writes it.
+
+    Raises:
+        TrainedRunError: Its reward model has not been trained yet.
+    """
+    if not run.progress.get("sessions_trained") or run.segment_sizes is None:
+        raise TrainedRunError(
+            f"the reward model of {run_dir} has not been trained yet: export it after its first labels"
+        )
+    obs_dim, act_dim = run.segment_sizes
+    net = run.ensemble["net"]
+    layers = sum(name.startswith("weights.") for name in net)
+    members, _, hidden = net["weights.0"].shape
+    ensemble = RewardEnsemble(obs_dim, act_dim, int(members), int(hidden), n_layers=layers - 1)
+    ensemble.net.load_state_dict(net)
+    return ensemble
+
+
 def export_reward(run_dir: Path, out: Path) -> RewardFileInfo:
     """Write the latest reward ensemble of the run in `run_dir` as a reward file; returns its info.
 
@@ -243,16 +262,7 @@ def export_reward(run_dir: Path, out: Path) -> RewardFileInfo:
     """
     check_suffix(Path(out), "reward")
     run = read_trained_run(run_dir)
-    if not run.progress.get("sessions_trained") or run.segment_sizes is None:
-        raise TrainedRunError(
-            f"the reward model of {run_dir} has not been trained yet: export it after its first labels"
-        )
-    obs_dim, act_dim = run.segment_sizes
-    net = run.ensemble["net"]
-    layers = sum(name.startswith("weights.") for name in net)
-    members, _, hidden = net["weights.0"].shape
-    ensemble = RewardEnsemble(obs_dim, act_dim, int(members), int(hidden), n_layers=layers - 1)
-    ensemble.net.load_state_dict(net)
+    ensemble = ensemble_of_run(run, run_dir)
     info = RewardFileInfo.of(
         ensemble,
         source="run",

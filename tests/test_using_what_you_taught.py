@@ -22,10 +22,12 @@ import pytest
 import torch
 
 from app.cli import main
+from rune import metrics
 from rune.collect import evaluate
 from rune.config import TeacherConfig, TrainConfig
 from rune.dataset import export_dataset
 from rune.envs import MetaWorldEnv
+from rune.experiment import read_metrics
 from rune.offline import export_reward, load_reward, read_reward
 from rune.policy import export_policy, load_policy, policy_from_run, policy_of_run, save_policy
 from rune.render.clips import clip_format
@@ -444,7 +446,6 @@ def test_reward_along_episodes_plays_the_runs_evaluation_and_sums_each_reward(ru
     rows = [row.split(" | ") for row in result.stdout.splitlines() if row.startswith(f"| {run_dir.name} |")]
     assert len(rows) == 2 and rows[0] == rows[1]  # one policy twice, on the same placements
     true_return, reward, same_reward = float(rows[0][2]), float(rows[0][4]), float(rows[0][5].rstrip(" |"))
-    logged = (run_dir / "metrics.csv").read_text().splitlines()
-    evaluated = float(next(line for line in logged if ",eval/return," in line).split(",")[2])
+    (evaluated,) = read_metrics(run_dir / "metrics.csv")[metrics.EVAL_RETURN].values()
     assert true_return == pytest.approx(evaluated, abs=0.5)  # the run's own final evaluation episode
     assert reward == same_reward and np.isfinite(reward)
