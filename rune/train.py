@@ -136,10 +136,8 @@ class Trainer(RunLoop[SAC]):
                 self.set_phase("pre-training")
                 self.gradient_steps(self.pretrain_step)
                 return
-            self.agent.reset_critic(self.task_reward_batch() if self.agent.resets_from_batch else None)
+            self.fresh_critics(self.task_reward_batch, self.task_reward_step)
             p.pretrained = True
-            for _ in range(self.config.reset_updates):
-                self.task_reward_step()
         self.set_phase("learning")
         self.gradient_steps(self.task_reward_step)
 
@@ -156,12 +154,16 @@ class Trainer(RunLoop[SAC]):
         self.set_phase("relabelling")
         self.feedback.relabel(self.buffer, version=self.progress.sessions_trained)
         self.progress.relabel_next = None
-        if first:
-            # PEBBLE: the pre-trained critic valued the entropy reward
-            self.agent.reset_critic(self.sample_batch() if self.agent.resets_from_batch else None)
-            self.set_phase("learning")
-            for _ in range(self.config.reset_updates):
-                self.policy_step()
+        if first:  # PEBBLE: the pre-trained critic valued the entropy reward
+            self.fresh_critics(self.sample_batch, self.policy_step)
+
+    def fresh_critics(self, batch: Callable[[], Batch], step: Callable[[], None]) -> None:
+        """PEBBLE's reset at the end of pre-training: fresh critics (their batch statistics from
+        `batch()`, for critics that keep any), then `--reset-updates` gradient steps of `step`."""
+        self.agent.reset_critic(batch() if self.agent.resets_from_batch else None)
+        self.set_phase("learning")
+        for _ in range(self.config.reset_updates):
+            step()
 
 
 class RunTrainer(Protocol):
