@@ -177,6 +177,9 @@ class TrainConfig:
     """Steps per segment shown in a query."""
     ensemble_size: int = 3
     """Members of the reward-model ensemble."""
+    reward_inputs: Literal["obs-act", "obs"] = "obs-act"
+    """What the learned reward reads of each step: `obs-act`, the observation and the action
+    (PEBBLE's and RUNE's r(s, a)), or `obs`, the observation alone (r(s))."""
     selector: str = "disagreement"
     """Query selection: uniform, disagreement, entropy (B-Pref's: the members' mean entropy),
     entropy-of-mean (the entropy of the ensemble's mean preference) or policy-aligned (QPA's:

@@ -185,6 +185,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             n_members=config.ensemble_size,
             device=self.device,
             generator=torch.Generator().manual_seed(config.seed + 2),
+            actions=config.reward_inputs == "obs-act",
         )
         self.intrinsic = _intrinsic_for(config, obs_dim, act_dim, self.device, self.reference_states)
         check_observation_entries(config, obs_dim)

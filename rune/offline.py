@@ -24,7 +24,7 @@ import math
 import sys
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -41,7 +41,8 @@ REWARD_FORMAT_VERSION = 1
 """Version of the reward file's layout; a loader refuses newer files."""
 
 MODEL_DESCRIPTION = (
-    "each member: r(obs, act) = tanh(layer_L(...leaky_relu(layer_0(concat(obs, act)), negative_slope)...)),"
+    "each member: r(obs, act) = tanh(layer_L(...leaky_relu(layer_0(x), negative_slope)...)),"
+    " x = concat(obs, act), or obs alone where `actions` is false,"
     " layer_i(h) = h @ weights.i[member] + biases.i[member]; reward = mean over members,"
     " uncertainty = their standard deviation (ddof 0)"
 )
@@ -66,6 +67,8 @@ class FitRewardConfig:
     """Fraction of pairs kept aside to measure accuracy on pairs the model never saw."""
     seed: int = 0
     """Seed of the split, the initial weights and the shuffling."""
+    reward_inputs: Literal["obs-act", "obs"] = "obs-act"
+    """What the reward reads of each step: the observation and the action, or the observation alone."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +99,8 @@ class RewardFileInfo:
     """Hidden layers per member."""
     negative_slope: float = 0.01
     """Slope of the leaky ReLU between layers."""
+    actions: bool = True
+    """The members read the action beside the observation; false: the observation alone."""
     source: str = "unknown"
     """`fit-reward` (fitted offline to a dataset), `run` (a run's latest ensemble) or `pt` (an
     older `.pt` file, which said nothing more)."""
@@ -137,6 +142,7 @@ class RewardFileInfo:
             hidden=int(weights[0].shape[-1]) if len(weights) > 1 else 0,
             n_layers=len(weights) - 1,
             negative_slope=float(ensemble.net.negative_slope),
+            actions=ensemble.actions,
             **known,
         )
 
@@ -151,7 +157,11 @@ def fit_reward(args: FitRewardConfig) -> tuple[RewardEnsemble, FitResult]:
     train, held = data.take(order[n_holdout:]), data.take(order[:n_holdout])
     obs_dim, act_dim = data.obs0.shape[-1], data.act0.shape[-1]
     ensemble = RewardEnsemble(
-        obs_dim, act_dim, n_members=args.ensemble_size, generator=torch.Generator().manual_seed(args.seed)
+        obs_dim,
+        act_dim,
+        n_members=args.ensemble_size,
+        generator=torch.Generator().manual_seed(args.seed),
+        actions=args.reward_inputs == "obs-act",
     )
     stats = ensemble.train(train, args.epochs, accuracy_stop=args.accuracy_stop, rng=rng)
     accuracy = holdout_accuracy(ensemble, held.obs0, held.act0, held.obs1, held.act1, held.label)
@@ -205,7 +215,13 @@ def read_reward(path: Path, device: torch.device | None = None) -> tuple[RewardE
     try:
         info = RewardFileInfo(**known_fields(RewardFileInfo, loaded.record))
         ensemble = RewardEnsemble(
-            info.obs_dim, info.act_dim, info.n_members, info.hidden, info.n_layers, device=device
+            info.obs_dim,
+            info.act_dim,
+            info.n_members,
+            info.hidden,
+            info.n_layers,
+            device=device,
+            actions=info.actions,
         )
         ensemble.net.negative_slope = info.negative_slope
         ensemble.net.load_state_dict(loaded.tensors)
@@ -246,7 +262,8 @@ def ensemble_of_run(run: TrainedRun, run_dir: Path) -> RewardEnsemble:
     net = run.ensemble["net"]
     layers = sum(name.startswith("weights.") for name in net)
     members, _, hidden = net["weights.0"].shape
-    ensemble = RewardEnsemble(obs_dim, act_dim, int(members), int(hidden), n_layers=layers - 1)
+    actions = run.config.reward_inputs == "obs-act"
+    ensemble = RewardEnsemble(obs_dim, act_dim, int(members), int(hidden), layers - 1, actions=actions)
     ensemble.net.load_state_dict(net)
     return ensemble
 

@@ -363,7 +363,7 @@ class RewardEnsemble:
 
     Args:
         obs_dim: Observation size.
-        act_dim: Action size.
+        act_dim: Action size (the methods take actions whether or not the members read them).
         n_members: Ensemble size (3 in PEBBLE and RUNE).
         hidden: Hidden units per layer.
         n_layers: Hidden layers.
@@ -371,6 +371,8 @@ class RewardEnsemble:
         device: Where the weights live and the maths runs.
         generator: Draws the initial weights (on the CPU, so a seed gives the same network on any
             device); None means a generator seeded with 0.
+        actions: The members read the action beside the observation (PEBBLE's r(s, a)); False
+            gives r(s), the action left out.
     """
 
     def __init__(
@@ -383,20 +385,23 @@ class RewardEnsemble:
         lr: float = 3e-4,
         device: torch.device = torch.device("cpu"),  # noqa: B008 (an immutable default)
         generator: torch.Generator | None = None,
+        actions: bool = True,
     ) -> None:
         generator = generator if generator is not None else torch.Generator().manual_seed(0)
         self.obs_dim = obs_dim
         self.act_dim = act_dim
+        self.actions = actions
         self.n_members = n_members
         self.device = device
-        self.net = EnsembleMLP(obs_dim + act_dim, n_members, hidden, n_layers, generator).to(device)
+        in_dim = obs_dim + act_dim if actions else obs_dim
+        self.net = EnsembleMLP(in_dim, n_members, hidden, n_layers, generator).to(device)
         # One Adam over the stacked weights updates each member exactly as its own Adam would:
         # Adam is elementwise, and the summed loss gives each member only its own gradient.
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Every member's reward for each step: (..., obs_dim), (..., act_dim) -> (n_members, ...)."""
-        x = torch.cat([obs, act], dim=-1)
+        x = self._inputs(obs, act)
         return self.net(x.reshape(-1, x.shape[-1])).reshape(self.n_members, *x.shape[:-1])
 
     def _member_returns(
@@ -406,9 +411,13 @@ class RewardEnsemble:
 
         `mask`, (M, ..., H), keeps only some steps of each segment (a temporal crop).
         """
-        x = torch.cat([obs, act], dim=-1)
+        x = self._inputs(obs, act)
         rewards = self.net(x.reshape(self.n_members, -1, x.shape[-1])).reshape(x.shape[:-1])
         return (rewards if mask is None else rewards * mask).sum(-1)
+
+    def _inputs(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """What the members read of each step: the observation and, unless left out, the action."""
+        return torch.cat([obs, act], dim=-1) if self.actions else obs
 
     @torch.inference_mode()
     def predict(

@@ -143,6 +143,20 @@ def test_ensemble_learns_an_oracle_ordering_of_synthetic_segments() -> None:
     assert np.mean(stats.accuracy) >= 0.97
 
 
+def test_an_observation_only_reward_reads_no_action_and_learns_from_the_observations() -> None:
+    rng = np.random.default_rng(0)
+    weights = rng.standard_normal(OBS_DIM).astype(np.float32)
+    train, _, _ = linear_reward_pairs(300, 10, rng, weights)
+    held_out, return0, return1 = linear_reward_pairs(500, 10, rng, weights)
+    ensemble = RewardEnsemble(OBS_DIM, ACT_DIM, generator=torch.Generator().manual_seed(0), actions=False)
+    assert ensemble.net.weights[0].shape == (3, OBS_DIM, 256)
+    ensemble.train(train, epochs=50, rng=rng)
+    obs, act = held_out.obs0.reshape(-1, OBS_DIM), held_out.act0.reshape(-1, ACT_DIM)
+    np.testing.assert_array_equal(ensemble.predict(obs, act)[0], ensemble.predict(obs, -act)[0])
+    probs = ensemble.preference_probs(held_out.obs0, held_out.act0, held_out.obs1, held_out.act1)
+    assert np.mean((probs.mean(0) > 0.5) == (return1 > return0)) >= 0.9
+
+
 def test_training_stops_early_at_the_accuracy_threshold() -> None:
     rng = np.random.default_rng(0)
     data, _, _ = linear_reward_pairs(64, 5, rng, np.ones(OBS_DIM, np.float32))

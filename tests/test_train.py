@@ -82,6 +82,18 @@ def test_task_reward_run_can_pre_train_first_as_pebble_does(
     assert phases == ["collecting", "pre-training", "learning", "done"]
 
 
+def test_an_observation_only_reward_run_learns_and_exports_r_of_s(
+    rune_cli: Callable[..., Any], tmp_path: Path
+) -> None:
+    from rune.offline import export_reward, read_reward
+
+    _train(rune_cli, tmp_path / "obs", "--reward-inputs", "obs", "--steps", "1200")
+    info = export_reward(tmp_path / "obs", tmp_path / "reward.safetensors")
+    ensemble, _ = read_reward(tmp_path / "reward.safetensors")
+    assert not info.actions and info.labels and ensemble.net.weights[0].shape[1] == info.obs_dim == 39
+    assert "reward/accuracy" in (tmp_path / "obs" / "metrics.csv").read_text()
+
+
 def test_killed_run_resumes_without_losing_or_repeating_a_label(
     rune_cli: Callable[..., Any], tmp_path: Path
 ) -> None:

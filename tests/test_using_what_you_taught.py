@@ -28,7 +28,7 @@ from rune.config import TeacherConfig, TrainConfig
 from rune.dataset import export_dataset
 from rune.envs import MetaWorldEnv
 from rune.experiment import read_metrics
-from rune.offline import export_reward, load_reward, read_reward
+from rune.offline import export_reward, load_reward, read_reward, save_reward
 from rune.policy import export_policy, load_policy, policy_from_run, policy_of_run, save_policy
 from rune.render.clips import clip_format
 from rune.render.play import EVAL_SEED_OFFSET, EpisodeResult, caption, play_frames
@@ -140,6 +140,16 @@ def test_fit_reward_writes_a_reward_file_with_its_held_out_accuracy(
     assert (info.source, info.task, info.segment_length, info.labels) == ("fit-reward", TASK, 10, 9)
     assert info.holdout_accuracy in (0.0, 1.0)  # one held-out pair
     assert ensemble.n_members == 3
+
+
+def test_an_observation_only_reward_file_round_trips_and_says_it_reads_no_action(tmp_path: Path) -> None:
+    ensemble = RewardEnsemble(39, 4, n_members=2, generator=torch.Generator().manual_seed(3), actions=False)
+    save_reward(ensemble, tmp_path / "reward.safetensors")
+    with no_pickle():
+        loaded, info = read_reward(tmp_path / "reward.safetensors")
+    obs, act = _steps(np.random.default_rng(2), 16)
+    np.testing.assert_array_equal(loaded.predict(obs, act), ensemble.predict(obs, act))
+    assert not info.actions and not loaded.actions and (info.obs_dim, info.act_dim) == (39, 4)
 
 
 def test_an_older_pt_reward_file_still_loads(tmp_path: Path) -> None:
