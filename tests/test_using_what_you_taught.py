@@ -14,6 +14,7 @@ import pickle
 import re
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import metaworld  # noqa: F401 (registers the Meta-World gymnasium environments)
@@ -459,3 +460,46 @@ def test_reward_along_episodes_plays_the_runs_evaluation_and_sums_each_reward(ru
     (evaluated,) = read_metrics(run_dir / "metrics.csv")[metrics.EVAL_RETURN].values()
     assert true_return == pytest.approx(evaluated, abs=0.5)  # the run's own final evaluation episode
     assert reward == same_reward and np.isfinite(reward)
+
+
+def _bench(name: str) -> Any:
+    """A bench script, imported as a module."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "bench" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # where its dataclasses look their annotations up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_refit_scores_a_reward_by_how_it_ranks_episodes_as_the_true_return_does() -> None:
+    refit = _bench("refit_run_labels")
+    rng = np.random.default_rng(0)
+    returns, solved = [10.0, 40.0, 20.0, 30.0], [False, True, False, True]
+    episodes = [
+        refit.Episode(np.full((5, 39), r, np.float32), rng.uniform(-1, 1, (5, 4)), r, s)
+        for r, s in zip(returns, solved, strict=True)
+    ]
+    assert refit.score(lambda o, a: o[:, 0], episodes) == (pytest.approx(1.0), 1.0)
+    assert refit.score(lambda o, a: -o[:, 0], episodes) == (pytest.approx(-1.0), 0.0)
+    ranked = refit.score(lambda o, a: np.where(o[:, 0] == 20.0, 100.0, o[:, 0]), episodes)
+    assert ranked == (pytest.approx(0.4), 0.5)  # the 20 summed highest: ranks 0 2 3 1 against 0 3 1 2
+
+
+def test_refit_run_labels_scores_the_runs_own_reward_and_both_refits(run_dir: Path) -> None:
+    import subprocess
+    import sys
+
+    script = Path(__file__).parents[1] / "bench" / "refit_run_labels.py"
+    result = subprocess.run(
+        [sys.executable, str(script), str(run_dir), "--episodes", "2", "--fits", "1", "--epochs", "2"],
+        capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    name = f"| {run_dir.parents[1].name}/{run_dir.name} |"
+    rows = [row.split(" | ") for row in result.stdout.splitlines() if row.startswith(name)]
+    assert [row[3] for row in rows] == ["the run's own (obs, act)", "refit (obs, act)", "refit (obs)"]
+    assert all(row[1] == "10" for row in rows)  # the tiny run's labels
