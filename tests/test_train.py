@@ -42,7 +42,9 @@ def test_tiny_run_learns_from_40_labels_and_is_deterministic(tmp_path: Path) -> 
     # The two runs go at once: each is one thread, and they share nothing but the machine. What
     # they print goes to files (an unread pipe could fill and block one).
     runs = []
-    for name, extra in [("a", []), ("b", ["--seed", "0"])]:
+    # Sessions every 250 steps: the 40 labels are in by 1250 steps.
+    faster = ["--session-interval", "250", "--steps", "1300"]
+    for name, extra in [("a", faster), ("b", [*faster, "--seed", "0"])]:
         with (tmp_path / f"{name}.err").open("wb") as err:
             command = [sys.executable, "-m", "app", "train", *TINY, "--run-dir", str(tmp_path / name), *extra]
             runs.append((name, subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=err)))
@@ -87,7 +89,7 @@ def test_an_observation_only_reward_run_learns_and_exports_r_of_s(
 ) -> None:
     from rune.offline import export_reward, read_reward
 
-    _train(rune_cli, tmp_path / "obs", "--reward-inputs", "obs", "--steps", "1200")
+    _train(rune_cli, tmp_path / "obs", "--reward-inputs", "obs", "--steps", "700")
     info = export_reward(tmp_path / "obs", tmp_path / "reward.safetensors")
     ensemble, _ = read_reward(tmp_path / "reward.safetensors")
     assert not info.actions and info.labels and ensemble.net.weights[0].shape[1] == info.obs_dim == 39

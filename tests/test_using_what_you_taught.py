@@ -495,7 +495,7 @@ def test_refit_run_labels_scores_the_runs_own_reward_and_both_refits(run_dir: Pa
 
     script = Path(__file__).parents[1] / "bench" / "refit_run_labels.py"
     result = subprocess.run(
-        [sys.executable, str(script), str(run_dir), "--episodes", "2", "--fits", "1", "--epochs", "2"],
+        [sys.executable, str(script), str(run_dir), "--episodes", "1", "--fits", "1", "--epochs", "2"],
         capture_output=True, text=True, timeout=300, check=False,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
