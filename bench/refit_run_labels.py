@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from reward_along_episodes import play_episode  # bench/ is on the path of a bench script
 
 from rune.dataset import PreferenceDataset, export_dataset, load_dataset
 from rune.families import open_task
@@ -51,18 +52,7 @@ def probe_episodes(run_dirs: list[Path], episodes: int) -> list[Episode]:
         policy = policy_of_run(read_trained_run(run_dir))
         seed = first.seed + EVAL_SEED_OFFSET
         with open_task(first.task, seed, first.max_episode_steps, first.goals) as env:
-            for _ in range(episodes):
-                obs, true_return, success, done = env.reset(), 0.0, False, False
-                observations, actions = [], []
-                while not done:
-                    action = policy(obs)
-                    observations.append(obs)
-                    actions.append(action)
-                    step = env.step(action)
-                    obs, true_return, success = step.obs, true_return + step.reward, success or step.success
-                    done = step.terminated or step.truncated
-                o, a = np.asarray(observations, np.float32), np.asarray(actions, np.float32)
-                played.append(Episode(o, a, true_return, success))
+            played += [Episode(*play_episode(policy, env)) for _ in range(episodes)]
     return played
 
 

@@ -11,6 +11,7 @@ each run's learned reward summed over the episode are printed as a markdown tabl
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,25 @@ from rune.families import open_task
 from rune.offline import ensemble_of_run
 from rune.policy import policy_of_run
 from rune.render.play import EVAL_SEED_OFFSET
+from rune.tasks import Task
 from rune.trained import read_trained_run
+
+
+def play_episode(
+    policy: Callable[[np.ndarray], np.ndarray], env: Task
+) -> tuple[np.ndarray, np.ndarray, float, bool]:
+    """One episode of `policy` until the environment ends it: its observations and actions, each
+    (T, dim) float32, its true return and whether it succeeded."""
+    obs, true_return, success, done = env.reset(), 0.0, False, False
+    observations, actions = [], []
+    while not done:
+        action = policy(obs)
+        observations.append(obs)
+        actions.append(action)
+        step = env.step(action)
+        obs, true_return, success = step.obs, true_return + step.reward, success or step.success
+        done = step.terminated or step.truncated
+    return np.asarray(observations, np.float32), np.asarray(actions, np.float32), true_return, success
 
 
 def main() -> None:
@@ -40,16 +59,7 @@ def main() -> None:
         policy = policy_of_run(run)
         with open_task(first.task, seed, first.max_episode_steps, first.goals) as env:
             for episode in range(args.episodes):
-                obs, true_return, success, done = env.reset(), 0.0, False, False
-                observations, actions = [], []
-                while not done:
-                    action = policy(obs)
-                    observations.append(obs)
-                    actions.append(action)
-                    step = env.step(action)
-                    obs, true_return, success = step.obs, true_return + step.reward, success or step.success
-                    done = step.terminated or step.truncated
-                o, a = np.asarray(observations, np.float32), np.asarray(actions, np.float32)
+                o, a, true_return, success = play_episode(policy, env)
                 sums = [float(np.sum(reward.predict(o, a)[0])) for reward in rewards]
                 cells = " | ".join(f"{s:.1f}" for s in sums)
                 print(f"| {name} | {episode} | {true_return:.0f} | {'yes' if success else 'no'} | {cells} |")

@@ -467,7 +467,10 @@ def _bench(name: str) -> Any:
     import importlib.util
     import sys
 
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "bench" / f"{name}.py")
+    bench = Path(__file__).parents[1] / "bench"
+    if str(bench) not in sys.path:
+        sys.path.insert(0, str(bench))  # a bench script imports its neighbours as a script does
+    spec = importlib.util.spec_from_file_location(name, bench / f"{name}.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module  # where its dataclasses look their annotations up
