@@ -218,6 +218,11 @@ class TrainConfig:
     `--ppo.reward-epochs`; `continuous` runs `retrain_every / session_size` of them per retraining)."""
     reward_accuracy_stop: float = 0.97
     """Stop reward training early once the members' mean training accuracy reaches this (B-Pref: 0.97)."""
+    refit_epochs: int = 0
+    """Once the label budget is spent, refit the reward model cold: fresh weights, every label, up
+    to this many epochs (stopping at `reward_accuracy_stop`), and relabel the buffer with it; 0:
+    the model trained on as the labels arrived stays (`continuous` trains it warm, a few epochs
+    every `retrain_every` labels)."""
     reward_batch_size: int = 128
     """Minibatch size of reward-model training."""
     beta0: float = 0.05
@@ -364,6 +369,7 @@ def validate(config: TrainConfig) -> None:
         "feedback": config.feedback, "seed-steps": config.seed_steps, "unsup-steps": config.unsup_steps,
         "eval-episodes": config.eval_episodes, "reset-updates": config.reset_updates,
         "threads": config.threads, "threads-when-spent": config.threads_when_spent,
+        "refit-epochs": config.refit_epochs,
     }  # fmt: skip
     for name, value in counts.items():
         if value < 0:

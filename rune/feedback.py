@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+import torch
 
 from rune import crowd, metrics
 from rune.buffer import ReplayBuffer
@@ -167,7 +168,7 @@ class FeedbackLoop:
             self._segments[segment_id] = self.store.get_segment(segment_id)
         return self._segments[segment_id]
 
-    def train_reward(self, trained: int = 0) -> RewardTrainStats | None:
+    def train_reward(self, trained: int = 0, refit_epochs: int = 0) -> RewardTrainStats | None:
         """Fit the ensemble on all labels so far (None when there are none yet).
 
         The stats' `n_labels` is the label budget's count the training covered (originals, skips left
@@ -178,6 +179,9 @@ class FeedbackLoop:
             trained: How many of the run's budget labels, in the order answered, the current
                 model was trained on (0: it is untrained). It is first scored on the labels after
                 those, which it has never seen: the prequential accuracy.
+            refit_epochs: Positive: start from fresh weights (drawn from the feedback's generator)
+                and fit for up to this many epochs, a cold refit; 0: train on from the current
+                weights for the run's `reward_update_epochs`.
         """
         found = self.training_set()
         if found is None:
@@ -190,9 +194,12 @@ class FeedbackLoop:
             accuracy = self.ensemble.accuracy(new)
             prequential = None if np.isnan(accuracy) else accuracy
         c = self.config
+        if refit_epochs:
+            seed = int(self.rng.integers(2**63))
+            self.ensemble.reinitialise(torch.Generator().manual_seed(seed))
         stats = self.ensemble.train(
             data,
-            c.reward_update_epochs(),
+            refit_epochs or c.reward_update_epochs(),
             c.reward_batch_size,
             c.reward_accuracy_stop,
             rng=self.rng,

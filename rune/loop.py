@@ -342,7 +342,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             used = self.feedback.labels_used()
         new = used - p.labels_trained
         if new >= c.retrain_every or (new > 0 and used >= c.feedback):
-            self.retrain()
+            self.retrain(refit=used >= c.feedback and c.refit_epochs > 0)
         if not p.pretrained and p.sessions_trained > 0 and p.env_step >= self.schedule.first_session:
             self.learned_from_session(first=True)
             p.pretrained = True
@@ -373,10 +373,15 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         if wanted and torch.get_num_threads() != wanted:
             torch.set_num_threads(wanted)
 
-    def retrain(self) -> None:
-        """`continuous`: train the ensemble (warm) on every label so far; then relabel the buffer a
-        chunk per step."""
-        stats = self.feedback.train_reward(self.progress.labels_trained)
+    def retrain(self, refit: bool = False) -> None:
+        """`continuous`: train the ensemble on every label so far, warm or (`refit`, once the
+        budget is spent) cold for `refit_epochs`; then relabel the buffer a chunk per step."""
+        previous, epochs = self.phase, self.config.refit_epochs if refit else 0
+        if refit:
+            self.set_phase("training the reward model")
+        stats = self.feedback.train_reward(self.progress.labels_trained, epochs)
+        if previous is not None:
+            self.set_phase(previous)
         if stats is None:
             return
         self.trained(stats)
@@ -528,10 +533,11 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         self.set_phase("waiting for labels")
         self.feedback.wait(session, heartbeat=lambda: self.store.heartbeat(self.run_id))
         self.set_phase("training the reward model")
-        stats = self.feedback.train_reward(self.progress.labels_trained)
+        self.labels_remain = self.feedback.budget_left() > 0
+        refit = 0 if self.labels_remain else self.config.refit_epochs
+        stats = self.feedback.train_reward(self.progress.labels_trained, refit)
         self.store.close_session(self.run_id, session)
         self.progress.awaiting = None
-        self.labels_remain = self.feedback.budget_left() > 0
         if stats is None:  # every answer was a skip: nothing to learn from yet
             return
         self.trained(stats)

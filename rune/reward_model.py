@@ -273,12 +273,17 @@ class EnsembleMLP(nn.Module):
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for fan_in, fan_out in itertools.pairwise(dims):
-            # nn.Linear's default initialisation, drawn from the given generator.
-            bound = 1.0 / math.sqrt(fan_in)
-            w = torch.empty(n_members, fan_in, fan_out).uniform_(-bound, bound, generator=generator)
-            b = torch.empty(n_members, 1, fan_out).uniform_(-bound, bound, generator=generator)
-            self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(b))
+            self.weights.append(nn.Parameter(torch.empty(n_members, fan_in, fan_out)))
+            self.biases.append(nn.Parameter(torch.empty(n_members, 1, fan_out)))
+        self.reset_parameters(generator)
+
+    @torch.no_grad()
+    def reset_parameters(self, generator: torch.Generator) -> None:
+        """Draw every weight afresh: nn.Linear's default initialisation, from `generator`."""
+        for w, b in zip(self.weights, self.biases, strict=True):
+            bound = 1.0 / math.sqrt(w.shape[1])
+            w.copy_(torch.empty(w.shape).uniform_(-bound, bound, generator=generator))
+            b.copy_(torch.empty(b.shape).uniform_(-bound, bound, generator=generator))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Rewards in (-1, 1) of B inputs.
@@ -395,9 +400,15 @@ class RewardEnsemble:
         self.device = device
         in_dim = obs_dim + act_dim if actions else obs_dim
         self.net = EnsembleMLP(in_dim, n_members, hidden, n_layers, generator).to(device)
+        self.lr = lr
         # One Adam over the stacked weights updates each member exactly as its own Adam would:
         # Adam is elementwise, and the summed loss gives each member only its own gradient.
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
+
+    def reinitialise(self, generator: torch.Generator) -> None:
+        """Start over: fresh weights drawn from `generator`, and an optimiser with no history."""
+        self.net.reset_parameters(generator)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=self.lr)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Every member's reward for each step: (..., obs_dim), (..., act_dim) -> (n_members, ...)."""

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from rune import metrics
 from rune.config import ConfigError, TeacherConfig, TrainConfig, validate
@@ -163,6 +164,46 @@ def test_a_continuous_run_never_waits_keeps_its_queue_and_learns_as_labels_arriv
         assert stats.prequential_accuracy == before.accuracy(data.take(np.arange(n - 7, n)))
         assert trainer.feedback.train_reward(trained=0).prequential_accuracy is None  # type: ignore[union-attr]
         assert trainer.feedback.train_reward(trained=n).prequential_accuracy is None  # type: ignore[union-attr]
+
+
+def test_once_the_budget_is_spent_the_reward_is_refit_cold_and_the_buffer_relabelled(
+    tmp_path: Path, trainers: list[Trainer]
+) -> None:
+    # No early stop, so that every training runs the epochs it was given: six warm each time, then
+    # the cold refit's forty.
+    config = dataclasses.replace(TINY, run_dir=tmp_path, refit_epochs=40, reward_accuracy_stop=1.01)
+    run_training(config, labeller_for)
+    with Store.open(tmp_path) as store:
+        run_id = store.runs()[0].id
+        epochs = [int(p.value) for p in store.metrics(run_id, metrics.REWARD_EPOCHS)]
+        trained_on = [int(p.value) for p in store.metrics(run_id, "reward/labels")]
+        phases = [e.message for e in store.events(run_id, "phase")]
+    assert epochs[:-1] == [6] * (len(epochs) - 1) and epochs[-1] == 40
+    assert trained_on[-1] == config.feedback and trained_on.count(config.feedback) == 1  # refit once
+    shown = phases.index("training the reward model")  # the app says what holds the run that minute
+    assert phases[shown - 1 : shown + 2] == ["learning", "training the reward model", "learning"]
+    trainer = trainers[0]
+    p, b = trainer.progress, trainer.buffer
+    assert p.relabel_next is None and (b.reward_version[: b.size] == p.sessions_trained).all()
+    mean, _ = trainer.ensemble.predict(b.obs[: b.size], b.act[: b.size])
+    np.testing.assert_allclose(b.ext_reward[: b.size], mean, atol=1e-5)
+
+    # Cold: what the refit ends at depends on the labels and the generator, not on the weights it
+    # found. Two ensembles as far apart as a trained and an untrained one refit to the same weights.
+    feedback, state = trainer.feedback, trainer.feedback.rng.bit_generator.state
+    with Store.open(tmp_path) as store:
+        feedback.store = store  # the run closed its own
+        refits = []
+        for scale in (0.0, 3.0):
+            with torch.no_grad():
+                for w in trainer.ensemble.net.parameters():
+                    w.mul_(scale)
+            feedback.rng.bit_generator.state = state
+            stats = feedback.train_reward(config.feedback, refit_epochs=5)
+            assert stats is not None and stats.epochs == 5
+            refits.append([w.detach().clone() for w in trainer.ensemble.net.parameters()])
+    for first, second in zip(*refits, strict=True):
+        torch.testing.assert_close(first, second)
 
 
 def test_pairs_asked_ahead_wait_for_the_pace_and_the_labels_keep_its_steps(

@@ -96,6 +96,19 @@ def test_an_observation_only_reward_run_learns_and_exports_r_of_s(
     assert "reward/accuracy" in (tmp_path / "obs" / "metrics.csv").read_text()
 
 
+def test_the_session_that_spends_the_budget_refits_the_reward_cold(
+    rune_cli: Callable[..., Any], tmp_path: Path
+) -> None:
+    # Sessions at 500 and 600 steps; the second spends the 20 labels. No early stop: each training
+    # runs the epochs it was given.
+    refit = ["--feedback", "20", "--session-interval", "100", "--refit-epochs", "30"]
+    _train(rune_cli, tmp_path / "refit", *refit, "--reward-accuracy-stop", "1.01", "--steps", "700")
+    with Store.open(tmp_path / "refit") as store:
+        run_id = store.runs()[0].id
+        epochs = [(p.step, p.value) for p in store.metrics(run_id, "reward/epochs")]
+    assert epochs == [(500, 10.0), (600, 30.0)]
+
+
 def test_killed_run_resumes_without_losing_or_repeating_a_label(
     rune_cli: Callable[..., Any], tmp_path: Path
 ) -> None:
@@ -127,6 +140,7 @@ def test_killed_run_resumes_without_losing_or_repeating_a_label(
     [
         (["--task", "door-clsoe-v3"], "door-close-v3"),
         (["--session-size", "0"], "--session-size must be positive"),
+        (["--refit-epochs", "-1"], "--refit-epochs must not be negative"),
         (["--teacher", "human"], "rune serve"),
         (["--task-reward-pretrain"], "needs --method task-reward"),
         (["--entropy-dims", "4", "4"], "--entropy-dims must be distinct"),
