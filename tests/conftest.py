@@ -1,7 +1,9 @@
-"""Shared test setup: off-screen rendering through EGL, small torch thread pools, and the browser
-tests' screenshots."""
+"""Shared test setup: off-screen rendering through EGL, small torch thread pools, the longest test
+files first, and the browser tests' screenshots."""
 
+import collections
 import dataclasses
+import json
 import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -20,6 +22,43 @@ import torch
 torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[1]
+
+DURATIONS = ROOT / "tests" / "durations.json"
+"""Each test file's seconds (setup, call and teardown of its tests) in the last run given
+`--record-durations`. The files are collected longest first, so that the workers, which take whole
+files in collection order, are not left waiting on one long file at the end; a file not listed
+goes last."""
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--record-durations", action="store_true", help=f"write each test file's seconds to {DURATIONS.name}"
+    )
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    seconds = json.loads(DURATIONS.read_text()) if DURATIONS.exists() else {}
+    # A stable sort: each file's tests stay together, and in their order.
+    items.sort(key=lambda item: -seconds.get(_file_of(item.nodeid), 0.0))
+
+
+_file_seconds: collections.Counter[str] = collections.Counter()
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    _file_seconds[_file_of(report.nodeid)] += report.duration
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    worker = hasattr(session.config, "workerinput")  # under xdist the controller has every report
+    if session.config.getoption("record_durations") and not worker and _file_seconds:
+        ranked = {name: round(seconds, 1) for name, seconds in _file_seconds.most_common()}
+        DURATIONS.write_text(json.dumps(ranked, indent=1) + "\n")
+
+
+def _file_of(nodeid: str) -> str:
+    return nodeid.split("::")[0]
+
 
 SCREENSHOTS_ENV = "RUNE_SCREENSHOTS"
 """A folder to copy the browser tests' screenshots into, as small PNGs (the repository keeps its
