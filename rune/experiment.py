@@ -617,8 +617,23 @@ def ran_on(config: ExperimentConfig) -> str:
     return "Ran with " + "; ".join(sorted(combinations)) + "." if combinations else "No run has started yet."
 
 
+def seeds_on_disk(config: ExperimentConfig) -> tuple[int, ...]:
+    """The grid's seeds and those of every other seed's run directory of its cells already in OUT:
+    a grid run a seed per command (two at a time, say) is summarised whole by each."""
+    seeds = set(config.seeds)
+    for cell in grid(dataclasses.replace(config, seeds=(0,))):
+        name = cell.run_dir(config.out).name.removesuffix("-s0")
+        for run_dir in cell.run_dir(config.out).parent.glob(f"{name}-s*"):
+            seed = run_dir.name.removeprefix(f"{name}-s")
+            if seed.isdigit() and run_dir.is_dir():
+                seeds.add(int(seed))
+    return tuple(sorted(seeds))
+
+
 def write_summary(config: ExperimentConfig) -> str:
-    """Write OUT/summary.md and OUT/curves/*.png from the run directories; return the markdown."""
+    """Write OUT/summary.md and OUT/curves/*.png from the run directories of the grid's cells with
+    every seed found there (`seeds_on_disk`); return the markdown."""
+    config = dataclasses.replace(config, seeds=seeds_on_disk(config))
     results = collect_results(config)
     curves = plot_curves(results, config.out / "curves")
     base = config.base

@@ -28,8 +28,10 @@ from rune.experiment import (
     grid,
     mean_std,
     read_metrics,
+    seeds_on_disk,
     smallest_budgets,
     summary_table,
+    write_summary,
 )
 from rune.rundir import config_record
 from rune.store import Store
@@ -144,6 +146,18 @@ def test_cell_state_tells_finished_resumable_and_lost_runs_apart(tmp_path: Path)
         assert cell_state(run_dir) == "resume"
         store.set_run_status(run_dir.name, "finished")
         assert cell_state(run_dir) == "finished"
+
+
+def test_a_grid_run_a_seed_per_command_is_summarised_whole(tmp_path: Path) -> None:
+    # Seeds 0 and 3 ran earlier (one command each); this command runs seed 1. Other folders of the
+    # out directory are not the grid's cells.
+    config = _grid(tmp_path, methods=("rune",), seeds=(1,))
+    task = tmp_path / "reach-v3"
+    for name in ["rune-f15-s0", "rune-f15-s3", "pebble-f15-s2", "rune-f30-s4", "rune-f15-sx"]:
+        (task / name).mkdir(parents=True)
+    (task / "rune-f15-s5").write_text("not a run directory")
+    assert seeds_on_disk(config) == (0, 1, 3)
+    assert "| reach-v3 | 15 | PEBBLE + RUNE | – | – | – | 0/3 |" in write_summary(config)
 
 
 def test_summary_follows_the_results_protocol_on_a_synthetic_metrics_file(tmp_path: Path) -> None:
