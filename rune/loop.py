@@ -342,7 +342,7 @@ class RunLoop(abc.ABC, Generic[AgentT]):
             used = self.feedback.labels_used()
         new = used - p.labels_trained
         if new >= c.retrain_every or (new > 0 and used >= c.feedback):
-            self.retrain(refit=used >= c.feedback and c.refit_epochs > 0)
+            self.retrain(refit_epochs=c.refit_epochs if used >= c.feedback else 0)
         if not p.pretrained and p.sessions_trained > 0 and p.env_step >= self.schedule.first_session:
             self.learned_from_session(first=True)
             p.pretrained = True
@@ -373,14 +373,14 @@ class RunLoop(abc.ABC, Generic[AgentT]):
         if wanted and torch.get_num_threads() != wanted:
             torch.set_num_threads(wanted)
 
-    def retrain(self, refit: bool = False) -> None:
-        """`continuous`: train the ensemble on every label so far, warm or (`refit`, once the
-        budget is spent) cold for `refit_epochs`; then relabel the buffer a chunk per step."""
-        previous, epochs = self.phase, self.config.refit_epochs if refit else 0
-        if refit:
+    def retrain(self, refit_epochs: int = 0) -> None:
+        """`continuous`: train the ensemble on every label so far, warm or (`refit_epochs`, once the
+        budget is spent) cold; then relabel the buffer a chunk per step."""
+        previous = self.phase
+        if refit_epochs:  # many epochs, not a warm training's few: the page says what holds the run
             self.set_phase("training the reward model")
-        stats = self.feedback.train_reward(self.progress.labels_trained, epochs)
-        if previous is not None:
+        stats = self.feedback.train_reward(self.progress.labels_trained, refit_epochs)
+        if refit_epochs and previous is not None:
             self.set_phase(previous)
         if stats is None:
             return

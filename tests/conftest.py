@@ -25,9 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 DURATIONS = ROOT / "tests" / "durations.json"
 """Each test file's seconds (setup, call and teardown of its tests) in the last run given
-`--record-durations`. The files are collected longest first, so that the workers, which take whole
-files in collection order, are not left waiting on one long file at the end; a file not listed
-goes last."""
+`--record-durations` that ran it (a run of some files leaves the others' as they were). The files
+are collected longest first, so that the workers, which take whole files in collection order, are
+not left waiting on one long file at the end; a file not listed goes last."""
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -36,8 +36,12 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     )
 
 
+def _recorded() -> dict[str, float]:
+    return json.loads(DURATIONS.read_text()) if DURATIONS.exists() else {}
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    seconds = json.loads(DURATIONS.read_text()) if DURATIONS.exists() else {}
+    seconds = _recorded()
     # A stable sort: each file's tests stay together, and in their order.
     items.sort(key=lambda item: -seconds.get(_file_of(item.nodeid), 0.0))
 
@@ -52,7 +56,9 @@ def pytest_runtest_logreport(report: pytest.TestReport) -> None:
 def pytest_sessionfinish(session: pytest.Session) -> None:
     worker = hasattr(session.config, "workerinput")  # under xdist the controller has every report
     if session.config.getoption("record_durations") and not worker and _file_seconds:
-        ranked = {name: round(seconds, 1) for name, seconds in _file_seconds.most_common()}
+        seconds = _recorded()
+        seconds.update({name: round(s, 1) for name, s in _file_seconds.items()})
+        ranked = dict(sorted(seconds.items(), key=lambda item: -item[1]))
         DURATIONS.write_text(json.dumps(ranked, indent=1) + "\n")
 
 
