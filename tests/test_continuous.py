@@ -187,6 +187,13 @@ def test_once_the_budget_is_spent_the_reward_is_refit_cold_and_the_buffer_relabe
     assert p.relabel_next is None and (b.reward_version[: b.size] == p.sessions_trained).all()
     mean, _ = trainer.ensemble.predict(b.obs[: b.size], b.act[: b.size])
     np.testing.assert_allclose(b.ext_reward[: b.size], mean, atol=1e-5)
+    # The refit learnt the labels from its fresh start: it ranks the oracle's decisive pairs as
+    # the oracle did (a fresh, untrained ensemble agrees on about half).
+    with Store.open(tmp_path) as store:
+        trainer.feedback.store = store  # the run closed its own
+        data = trainer.feedback.dataset()
+    assert data is not None
+    assert trainer.ensemble.accuracy(data) >= 0.9, trainer.ensemble.accuracy(data)
 
     # Cold: what the refit ends at depends on the labels and the generator, not on the weights it
     # found. Two ensembles as far apart as a trained and an untrained one refit to the same weights.
